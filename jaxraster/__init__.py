@@ -1,0 +1,21 @@
+"""jaxraster: a differentiable triangle rasterizer in JAX with exact GPU coverage rules."""
+
+import importlib.metadata
+
+from ._interpolate import interpolate as interpolate
+from ._rasterize import Fragments as Fragments, rasterize as rasterize
+from ._safe import safe_div as safe_div, safe_normalize as safe_normalize
+from ._transforms import (
+    look_at as look_at,
+    normal_matrix as normal_matrix,
+    orthographic as orthographic,
+    perspective as perspective,
+    rotate as rotate,
+    scale as scale,
+    to_clip as to_clip,
+    transform_points as transform_points,
+    translate as translate,
+    viewport as viewport,
+)
+
+__version__ = importlib.metadata.version("jaxraster")

@@ -1,0 +1,91 @@
+"""Clipping in homogeneous clip space: the near plane and a guard band around the viewport.
+
+A triangle becomes a convex polygon of at most 8 vertices (3 + one per plane), split into a fan of at
+most 6 sub-triangles. Every polygon vertex carries its barycentric coordinates with respect to the input
+triangle (linear in clip space, hence perspective-correct), so attributes and ids always refer to the
+original triangle. The far plane is not clipped here: fragments at window depth >= 1 fail the depth
+test against the cleared buffer instead.
+
+The guard band keeps snapped window coordinates within `GUARD_PX` pixels of the viewport, which bounds
+the integers of the exact edge functions (see `_coverage.py`).
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._safe import safe_div
+
+GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
+MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
+
+
+def _clip_planes(resolution: tuple[int, int]) -> tuple:
+    """Signed distance functions (inside >= 0) of the near plane and the four guard-band planes."""
+    h, w = resolution
+    gx = 1 + 2 * GUARD_PX / w  # |x/w| <= gx keeps x_w within GUARD_PX pixels of [0, W]
+    gy = 1 + 2 * GUARD_PX / h
+    return (
+        lambda v: v[..., 2] + v[..., 3],
+        lambda v: gx * v[..., 3] - v[..., 0],
+        lambda v: gx * v[..., 3] + v[..., 0],
+        lambda v: gy * v[..., 3] - v[..., 1],
+        lambda v: gy * v[..., 3] + v[..., 1],
+    )
+
+
+def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], dist) -> tuple:
+    """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `dist(v) >= 0`."""
+    num, k, _ = verts.shape
+    d = dist(verts)
+    idx = jnp.arange(k, dtype=jnp.int32)
+    valid = idx[None, :] < count[:, None]
+    nxt = jnp.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)
+    v_next = jnp.take_along_axis(verts, nxt[..., None], axis=1)
+    d_next = jnp.take_along_axis(d, nxt, axis=1)
+    inside, inside_next = d >= 0, d_next >= 0
+    keep = valid & inside
+    cross = valid & (inside != inside_next)
+    # Intersect from the inside vertex towards the outside one, so that the two triangles sharing an
+    # edge compute the very same point whatever their traversal direction (watertight clipping).
+    v_in = jnp.where(inside[..., None], verts, v_next)
+    v_out = jnp.where(inside[..., None], v_next, verts)
+    d_in = jnp.where(inside, d, d_next)
+    d_out = jnp.where(inside, d_next, d)
+    t = safe_div(d_in, jnp.where(cross, d_in - d_out, 0))
+    crossing = v_in + t[..., None] * (v_out - v_in)
+    n_emit = keep.astype(jnp.int32) + cross.astype(jnp.int32)
+    start = jnp.cumsum(n_emit, axis=1) - n_emit
+    rows = jnp.arange(num)[:, None]
+    out = jnp.zeros((num, k + 1, verts.shape[-1]), verts.dtype)
+    out = out.at[rows, jnp.where(keep, start, k + 1)].set(verts, mode="drop")
+    out = out.at[rows, jnp.where(cross, start + keep, k + 1)].set(crossing, mode="drop")
+    return out, jnp.sum(n_emit, axis=1)
+
+
+def clip_triangles(
+    tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]
+) -> tuple[Float[Array, "F 6 3 4"], Float[Array, "F 6 3 3"], Bool[Array, "F 6"]]:
+    """Clip triangles to the near plane and the guard band and split the polygons into fans.
+
+    **Arguments:**
+
+    - `tri_clip`: `(F, 3, 4)` clip-space vertices of each triangle.
+    - `resolution`: `(H, W)`, which sets the guard band in NDC.
+
+    **Returns:** `(sub_clip, sub_bary, sub_valid)`: `(F, 6, 3, 4)` clip-space vertices of the fan
+    triangles, `(F, 6, 3, 3)` barycentrics of those vertices with respect to the input triangle, and
+    `(F, 6)` whether each fan triangle exists. A triangle that needs no clipping comes back unchanged,
+    bit for bit, as its first fan triangle.
+    """
+    num = tri_clip.shape[0]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
+    verts = jnp.concatenate([tri_clip, eye], axis=-1)
+    count = jnp.full((num,), 3, jnp.int32)
+    for dist in _clip_planes(resolution):
+        verts, count = _clip_against(verts, count, dist)
+    j = jnp.arange(MAX_SUB)
+    fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
+    sub = verts[:, fan]  # (F, 6, 3, 7)
+    valid = j[None, :] + 2 < count[:, None]
+    return sub[..., :4], sub[..., 4:], valid
+

@@ -1,0 +1,142 @@
+"""Exact coverage: snapped window coordinates and integer edge functions with the top-left rule.
+
+Window coordinates are snapped to 1/256 pixel (8 subpixel bits) and held as int32 in those units. Pixel
+`(r, c)` is sampled at its centre, `(256 c + 128, 256 r + 128)` in units. The edge function of the edge
+`a -> b` at point `p` is
+
+    E(p) = (x_b - x_a) (p_y - y_a) - (y_b - y_a) (p_x - x_a),
+
+positive on the interior side of a triangle oriented so that all three are positive inside (in y-down
+window space that is clockwise on screen). Its factors stay below 2^27 in magnitude thanks to the guard
+band (`_clip.GUARD_PX`) and resolutions up to `MAX_RESOLUTION`, so each product is formed exactly as a
+pair of int32 limbs (`hi * 2^28 + lo`, `0 <= lo < 2^28`) and compared exactly: no float rounding and no
+64-bit integers, whatever `jax_enable_x64` says.
+
+Ties (a centre exactly on an edge) follow the top-left rule: the pixel belongs to the triangle for which
+that edge is a top edge (horizontal, interior below it, at larger rows) or a left edge (interior to its
+right). With the interior on the positive side, an edge `a -> b` is top or left exactly when
+`dy < 0 or (dy == 0 and dx > 0)`.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._safe import safe_div
+
+SUBPIXEL = 256
+MAX_RESOLUTION = 16384
+_LIMB = 14
+_LIMB_MASK = (1 << _LIMB) - 1
+_LO_BITS = 2 * _LIMB
+_LO_MASK = (1 << _LO_BITS) - 1
+_UNIT_BOUND = 2**26  # |snapped coordinate| never exceeds this (guard band + viewport, with margin)
+
+
+def snap(
+    ndc_x: Float[Array, "*S"], ndc_y: Float[Array, "*S"], resolution: tuple[int, int]
+) -> tuple[Int[Array, "*S"], Int[Array, "*S"]]:
+    """NDC to window coordinates in 1/256 pixel units, rounded to nearest (ties to even), as int32.
+
+    `X = round((x + 1) * W * 128)`, `Y = round((1 - y) * H * 128)`: row 0 at the top.
+    """
+    h, w = resolution
+    x = jnp.round((ndc_x + 1) * (w * SUBPIXEL // 2))
+    y = jnp.round((1 - ndc_y) * (h * SUBPIXEL // 2))
+    bound = float(_UNIT_BOUND)
+    return (
+        jnp.clip(x, -bound, bound).astype(jnp.int32),
+        jnp.clip(y, -bound, bound).astype(jnp.int32),
+    )
+
+
+def mul_exact(a: Int[Array, "*S"], b: Int[Array, "*S"]) -> tuple[Int[Array, "*S"], Int[Array, "*S"]]:
+    """Exact product of int32 `a`, `b` with `|a|, |b| <= 2^27` as `(hi, lo)`: `a b = hi 2^28 + lo`."""
+    ah, al = a >> _LIMB, a & _LIMB_MASK  # arithmetic shift: a = ah 2^14 + al, 0 <= al < 2^14
+    bh, bl = b >> _LIMB, b & _LIMB_MASK
+    mid = ah * bl + al * bh  # |mid| < 2^28
+    lo = al * bl + ((mid & _LIMB_MASK) << _LIMB)  # < 2^29
+    hi = ah * bh + (mid >> _LIMB) + (lo >> _LO_BITS)
+    return hi, lo & _LO_MASK
+
+
+def greater(a: tuple, b: tuple) -> Bool[Array, "*S"]:
+    """`a > b` for exact `(hi, lo)` integers from `mul_exact`."""
+    return (a[0] > b[0]) | ((a[0] == b[0]) & (a[1] > b[1]))
+
+
+def equal(a: tuple, b: tuple) -> Bool[Array, "*S"]:
+    """`a == b` for exact `(hi, lo)` integers from `mul_exact`."""
+    return (a[0] == b[0]) & (a[1] == b[1])
+
+
+class Edges(eqx.Module):
+    """Integer edge setup of snapped triangles, oriented so the interior is on the positive side.
+
+    Fields are `(S, 3)` int32 arrays for the edges `v0 -> v1`, `v1 -> v2`, `v2 -> v0` (after the
+    orientation swap): start point `xa`, `ya`, direction `dx`, `dy`, and `owns` (bool), whether a tie
+    on that edge is covered (top or left edge). `area_sign` `(S,)` is the sign of twice the snapped
+    signed area before the swap (+1: clockwise on screen, i.e. back-facing in OpenGL's default).
+    """
+
+    xa: Int[Array, "S 3"]
+    ya: Int[Array, "S 3"]
+    dx: Int[Array, "S 3"]
+    dy: Int[Array, "S 3"]
+    owns: Bool[Array, "S 3"]
+    area_sign: Int[Array, " S"]
+
+
+def setup_edges(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> Edges:
+    """`Edges` of triangles with snapped vertex coordinates `x`, `y` `(S, 3)` (int32, 1/256 px)."""
+    dx01, dy01 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0]
+    a = mul_exact(dx01, y[:, 2] - y[:, 0])
+    b = mul_exact(dy01, x[:, 2] - x[:, 0])
+    area_sign = greater(a, b).astype(jnp.int32) - greater(b, a).astype(jnp.int32)
+    flip = (area_sign < 0)[:, None]
+    x = jnp.where(flip, x[:, jnp.array([0, 2, 1])], x)
+    y = jnp.where(flip, y[:, jnp.array([0, 2, 1])], y)
+    nxt = jnp.array([1, 2, 0])
+    dx, dy = x[:, nxt] - x, y[:, nxt] - y
+    owns = (dy < 0) | ((dy == 0) & (dx > 0))
+    return Edges(xa=x, ya=y, dx=dx, dy=dy, owns=owns, area_sign=area_sign)
+
+
+def row_terms(edges: Edges, rows: Int[Array, " R"]) -> tuple:
+    """`dx (p_y - y_a)` for pixel-centre rows `rows`: exact `(hi, lo)` of shape `(S, 3, R)`."""
+    py = (SUBPIXEL * rows + SUBPIXEL // 2)[None, None, :]
+    return mul_exact(edges.dx[..., None], py - edges.ya[..., None])
+
+
+def col_terms(edges: Edges, cols: Int[Array, " C"]) -> tuple:
+    """`dy (p_x - x_a)` for pixel-centre columns `cols`: exact `(hi, lo)` of shape `(S, 3, C)`."""
+    px = (SUBPIXEL * cols + SUBPIXEL // 2)[None, None, :]
+    return mul_exact(edges.dy[..., None], px - edges.xa[..., None])
+
+
+def inside_edge(row: tuple, col: tuple, owns: Bool[Array, "*S"]) -> Bool[Array, "*S"]:
+    """Coverage by one edge from broadcast row and column terms: `E > 0`, or `E == 0` on an owned edge."""
+    return greater(row, col) | (equal(row, col) & owns)
+
+
+def depth_plane(
+    win: Float[Array, "S 3 3"],
+) -> Float[Array, "S 5"]:
+    """Screen-space plane of window depth through each triangle, as `(z0, dz/dx, dz/dy, x0, y0)`.
+
+    `win` holds float window coordinates `(x_w, y_w, z_w)` of the three vertices. Depth at window point
+    `(x, y)` is `z0 + dz/dx (x - x0) + dz/dy (y - y0)`, exactly `z0` for a triangle of constant depth.
+    """
+    x, y, z = win[..., 0], win[..., 1], win[..., 2]
+    ex1, ey1, ez1 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0], z[:, 1] - z[:, 0]
+    ex2, ey2, ez2 = x[:, 2] - x[:, 0], y[:, 2] - y[:, 0], z[:, 2] - z[:, 0]
+    area = ex1 * ey2 - ex2 * ey1
+    dzdx = safe_div(ez1 * ey2 - ez2 * ey1, area)
+    dzdy = safe_div(ex1 * ez2 - ex2 * ez1, area)
+    return jnp.stack([z[:, 0], dzdx, dzdy, x[:, 0], y[:, 0]], axis=-1)
+
+
+def plane_depth(plane: Float[Array, "*S 5"], x: Float[Array, "*S"], y: Float[Array, "*S"]) -> Float[Array, "*S"]:
+    """Evaluate `depth_plane` planes at window points `(x, y)`, clamped below at 0."""
+    z = plane[..., 0] + plane[..., 1] * (x - plane[..., 3]) + plane[..., 2] * (y - plane[..., 4])
+    return jnp.maximum(z, 0)

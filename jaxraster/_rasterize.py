@@ -1,0 +1,216 @@
+"""rasterize(): which triangle covers each pixel centre, with perspective-correct barycentrics and depth.
+
+The pipeline, per call:
+
+1. gather the triangles' clip-space vertices and clip them (`_clip.py`) into fans of sub-triangles;
+2. snap the sub-triangles to 1/256 pixel and set up exact integer edge functions (`_coverage.py`);
+3. resolve visibility (coverage plus a hard z-test) with no gradient, giving each pixel the index of
+   its winning sub-triangle;
+4. compute, differentiably and only for the winners, barycentrics with respect to the *original*
+   triangle (2D homogeneous rasterization, Olano and Greer 1997) and window depth.
+
+Step 3 here is the reference method: every pixel against every live sub-triangle, in chunks whose
+intermediate arrays stay below `_CHUNK_ELEMENTS` elements.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
+from ._clip import MAX_SUB, clip_triangles
+from ._coverage import (
+    SUBPIXEL,
+    Edges,
+    col_terms,
+    depth_plane,
+    inside_edge,
+    plane_depth,
+    row_terms,
+    setup_edges,
+    snap,
+)
+from ._safe import safe_div
+
+_CHUNK_ELEMENTS = 2**22
+
+
+class Fragments(eqx.Module):
+    """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
+
+    - `triangle_id`: `(H, W)` int32 index into `faces` of the visible triangle, `-1` on background.
+    - `bary`: `(H, W, 3)` perspective-correct barycentrics with respect to the vertices of
+      `faces[triangle_id]`, in that order; zeros on background.
+    - `bary_screen`: `(H, W, 3)` screen-affine barycentrics (what `noperspective` interpolation uses);
+      zeros on background.
+    - `depth`: `(H, W)` window depth in `[0, 1]` (`0.5 z/w + 0.5`); `1.0` on background.
+    """
+
+    triangle_id: Int[Array, "H W"]
+    bary: Float[Array, "H W 3"]
+    bary_screen: Float[Array, "H W 3"]
+    depth: Float[Array, "H W"]
+
+
+class _SubTriangles(eqx.Module):
+    """Clipped fan triangles, flattened to `S = 6 F`; sub-triangle `s` belongs to triangle `s // 6`."""
+
+    clip: Float[Array, "S 3 4"]  # clip-space vertices
+    bary: Float[Array, "S 3 3"]  # vertex barycentrics w.r.t. the original triangle
+    window: Float[Array, "S 3 3"]  # float window coordinates (x_w, y_w, z_w), unsnapped
+    live: Bool[Array, " S"]  # exists, nonzero snapped area, not culled, touches the viewport
+    edges: Edges
+
+
+def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Array, "*S 3"]:
+    """Clip space to float window coordinates `(x_w, y_w, z_w)`; `w = 0` maps to NDC 0."""
+    h, w = resolution
+    x, y, z = (safe_div(clip[..., i], clip[..., 3]) for i in range(3))
+    return jnp.stack([(x + 1) * (w / 2), (1 - y) * (h / 2), z / 2 + 0.5], axis=-1)
+
+
+def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool):
+    h, w = resolution
+    clip, bary, valid = clip_triangles(tri_clip, resolution)
+    clip, bary, valid = clip.reshape(-1, 3, 4), bary.reshape(-1, 3, 3), valid.reshape(-1)
+    window = _window(clip, resolution)
+    ndc_x = safe_div(clip[..., 0], clip[..., 3])
+    ndc_y = safe_div(clip[..., 1], clip[..., 3])
+    x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
+    edges = setup_edges(x, y)
+    on_screen = (
+        (jnp.max(x, axis=1) >= 0)
+        & (jnp.min(x, axis=1) <= SUBPIXEL * w)
+        & (jnp.max(y, axis=1) >= 0)
+        & (jnp.min(y, axis=1) <= SUBPIXEL * h)
+    )
+    # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
+    facing = edges.area_sign < 0 if cull_backfaces else edges.area_sign != 0
+    return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges)
+
+
+def _pixel_centres(resolution: tuple[int, int], dtype) -> tuple[Array, Array]:
+    """Window coordinates of pixel centres: `x (1, W)` and `y (H, 1)`."""
+    h, w = resolution
+    return (
+        (jnp.arange(w, dtype=dtype) + 0.5)[None, :],
+        (jnp.arange(h, dtype=dtype) + 0.5)[:, None],
+    )
+
+
+def _resolve_reference(sub: _SubTriangles, planes: Float[Array, "S 5"], resolution: tuple[int, int]):
+    """Winning sub-triangle per pixel, `(H, W)` int32 (`-1`: none), by testing every pixel.
+
+    Live sub-triangles are visited in index order (so in triangle-id order), `chunk` at a time; a
+    fragment replaces the stored one only when strictly nearer, so exact depth ties keep the lower id.
+    """
+    h, w = resolution
+    num = sub.live.shape[0]
+    chunk = max(1, min(num, _CHUNK_ELEMENTS // (h * w)))
+    order = jnp.argsort(~sub.live, stable=True).astype(jnp.int32)
+    order = jnp.concatenate([order, jnp.zeros(-num % chunk, jnp.int32)])
+    n_live = jnp.sum(sub.live, dtype=jnp.int32)
+    rows, cols = jnp.arange(h, dtype=jnp.int32), jnp.arange(w, dtype=jnp.int32)
+    xc, yc = _pixel_centres(resolution, planes.dtype)
+
+    def body(state):
+        start, best_z, best_id = state
+        idx = jax.lax.dynamic_slice(order, (start,), (chunk,))
+        alive = start + jnp.arange(chunk) < n_live
+        e = jax.tree.map(lambda a: a[idx], sub.edges)
+        r, c = row_terms(e, rows), col_terms(e, cols)
+        inside = alive[:, None, None]
+        for k in range(3):
+            inside &= inside_edge(
+                (r[0][:, k, :, None], r[1][:, k, :, None]),
+                (c[0][:, k, None, :], c[1][:, k, None, :]),
+                e.owns[:, k, None, None],
+            )
+        z = jnp.where(inside, plane_depth(planes[idx][:, None, None, :], xc[None], yc[None]), jnp.inf)
+        k = jnp.argmin(z, axis=0)
+        z_min = jnp.take_along_axis(z, k[None], axis=0)[0]
+        nearer = z_min < best_z
+        return start + chunk, jnp.where(nearer, z_min, best_z), jnp.where(nearer, idx[k], best_id)
+
+    init = (jnp.int32(0), jnp.ones((h, w), planes.dtype), jnp.full((h, w), -1, jnp.int32))
+    _, _, best = jax.lax.while_loop(lambda s: s[0] < n_live, body, init)
+    return best
+
+
+def _fragments(
+    sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, planes, resolution
+) -> Fragments:
+    """Differentiable per-pixel barycentrics and depth of the winning (sub-)triangles."""
+    h, w = resolution
+    hit = sub_id >= 0
+    s = jnp.where(hit, sub_id, 0)
+    tri = tri_clip[s // MAX_SUB]  # (H, W, 3, 4)
+    xc, yc = _pixel_centres(resolution, tri_clip.dtype)
+    xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
+    x, y, ww = tri[..., 0], tri[..., 1], tri[..., 3]
+    j, k = jnp.array([1, 2, 0]), jnp.array([2, 0, 1])
+    # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
+    lam = (
+        xn[..., None] * (y[..., j] * ww[..., k] - y[..., k] * ww[..., j])
+        + yn[..., None] * (x[..., k] * ww[..., j] - x[..., j] * ww[..., k])
+        + (x[..., j] * y[..., k] - x[..., k] * y[..., j])
+    )
+    bary = safe_div(lam, jnp.sum(lam, axis=-1, keepdims=True))
+    # Screen-affine barycentrics inside the sub-triangle, mapped back to the original triangle.
+    win = sub.window[s]  # (H, W, 3, 3)
+    ex = win[..., 0] - xc[..., None]
+    ey = win[..., 1] - yc[..., None]
+    sub_area = ex[..., j] * ey[..., k] - ex[..., k] * ey[..., j]
+    screen = safe_div(sub_area, jnp.sum(sub_area, axis=-1, keepdims=True))
+    bary_screen = jnp.einsum("hwv,hwvt->hwt", screen, sub.bary[s])
+    depth = plane_depth(planes[s], xc, yc)
+    return Fragments(
+        triangle_id=jnp.where(hit, s // MAX_SUB, -1),
+        bary=jnp.where(hit[..., None], bary, 0),
+        bary_screen=jnp.where(hit[..., None], bary_screen, 0),
+        depth=jnp.where(hit, depth, 1),
+    )
+
+
+@eqx.filter_jit
+def rasterize(
+    pos_clip: Float[ArrayLike, "V 4"],
+    faces: Int[ArrayLike, "F 3"],
+    *,
+    resolution: tuple[int, int],
+    cull_backfaces: bool = False,
+) -> Fragments:
+    """Rasterize triangles with OpenGL's coverage rules and a hard z-buffer.
+
+    Coverage is exact: window coordinates snapped to 1/256 pixel, pixel centres sampled, edge
+    functions evaluated in integer arithmetic, ties broken by the top-left rule, so a closed mesh covers
+    every pixel exactly once. Triangles are clipped to the near plane in clip space; fragments at or
+    beyond the far plane fail the depth test. The depth buffer starts at 1 and a fragment wins when it
+    is strictly nearer, so exact ties keep the lower triangle id.
+
+    **Arguments:**
+
+    - `pos_clip`: `(V, 4)` float clip-space vertex positions (OpenGL: NDC = xyz / w in `[-1, 1]`).
+    - `faces`: `(F, 3)` int32 vertex indices. Both windings are drawn unless `cull_backfaces`.
+    - `resolution`: `(H, W)` static ints. Keyword only.
+    - `cull_backfaces`: drop triangles that are clockwise on screen (OpenGL's default culling with
+      counter-clockwise front faces). Keyword only.
+
+    **Returns:** `Fragments`. `bary` and `depth` are differentiable in `pos_clip` (visibility held
+    fixed); `triangle_id` is not.
+
+    NaN or inf positions and out-of-range face indices raise a runtime error (also under `jit`).
+    """
+    resolution = check_resolution(resolution)
+    pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
+    faces = check_faces(faces)
+    pos_clip = finite_or_error(pos_clip, "pos_clip")
+    faces = indices_or_error(faces, pos_clip.shape[0])
+    tri_clip = pos_clip[faces]
+    if faces.shape[0] == 0:
+        tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
+    sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
+    planes = depth_plane(sub.window)
+    sub_id = _resolve_reference(jax.lax.stop_gradient(sub), jax.lax.stop_gradient(planes), resolution)
+    return _fragments(sub_id, tri_clip, sub, planes, resolution)
