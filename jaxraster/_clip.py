@@ -13,7 +13,7 @@ the integers of the exact edge functions (see `_coverage.py`).
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._safe import safe_div
+from ._safe import safe_div, stable_mul
 
 GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
 MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
@@ -26,10 +26,10 @@ def _clip_planes(resolution: tuple[int, int]) -> tuple:
     gy = 1 + 2 * GUARD_PX / h
     return (
         lambda v: v[..., 2] + v[..., 3],
-        lambda v: gx * v[..., 3] - v[..., 0],
-        lambda v: gx * v[..., 3] + v[..., 0],
-        lambda v: gy * v[..., 3] - v[..., 1],
-        lambda v: gy * v[..., 3] + v[..., 1],
+        lambda v: stable_mul(jnp.full_like(v[..., 3], gx), v[..., 3]) - v[..., 0],
+        lambda v: stable_mul(jnp.full_like(v[..., 3], gx), v[..., 3]) + v[..., 0],
+        lambda v: stable_mul(jnp.full_like(v[..., 3], gy), v[..., 3]) - v[..., 1],
+        lambda v: stable_mul(jnp.full_like(v[..., 3], gy), v[..., 3]) + v[..., 1],
     )
 
 
@@ -52,7 +52,7 @@ def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], dist) -
     d_in = jnp.where(inside, d, d_next)
     d_out = jnp.where(inside, d_next, d)
     t = safe_div(d_in, jnp.where(cross, d_in - d_out, 0))
-    crossing = v_in + t[..., None] * (v_out - v_in)
+    crossing = v_in + stable_mul(jnp.broadcast_to(t[..., None], v_in.shape), v_out - v_in)
     n_emit = keep.astype(jnp.int32) + cross.astype(jnp.int32)
     start = jnp.cumsum(n_emit, axis=1) - n_emit
     rows = jnp.arange(num)[:, None]

@@ -22,7 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._safe import safe_div
+from ._safe import safe_div, stable_mul
 
 SUBPIXEL = 256
 MAX_RESOLUTION = 16384
@@ -38,11 +38,14 @@ def snap(
 ) -> tuple[Int[Array, "*S"], Int[Array, "*S"]]:
     """NDC to window coordinates in 1/256 pixel units, rounded to nearest (ties to even), as int32.
 
-    `X = round((x + 1) * W * 128)`, `Y = round((1 - y) * H * 128)`: row 0 at the top.
+    `X = round((x + 1) * W * 128)`, `Y = round((1 - y) * H * 128)`: row 0 at the top. The products
+    are `stable_mul`'s (correctly rounded whenever `W` and `H` have at most 12 significant bits).
     """
     h, w = resolution
-    x = jnp.round((ndc_x + 1) * (w * SUBPIXEL // 2))
-    y = jnp.round((1 - ndc_y) * (h * SUBPIXEL // 2))
+    # stable_mul: the same bits in every compiled program (XLA may otherwise distribute the constant
+    # and fuse into an FMA), so coverage never depends on how the surrounding code was fused.
+    x = jnp.round(stable_mul(ndc_x + 1, jnp.full_like(ndc_x, w * SUBPIXEL // 2)))
+    y = jnp.round(stable_mul(1 - ndc_y, jnp.full_like(ndc_y, h * SUBPIXEL // 2)))
     bound = float(_UNIT_BOUND)
     return (
         jnp.clip(x, -bound, bound).astype(jnp.int32),
@@ -119,24 +122,24 @@ def inside_edge(row: tuple, col: tuple, owns: Bool[Array, "*S"]) -> Bool[Array, 
     return greater(row, col) | (equal(row, col) & owns)
 
 
-def depth_plane(
-    win: Float[Array, "S 3 3"],
-) -> Float[Array, "S 5"]:
+def depth_plane(win: Float[Array, "S 3 3"]) -> Float[Array, "S 5"]:
     """Screen-space plane of window depth through each triangle, as `(z0, dz/dx, dz/dy, x0, y0)`.
 
     `win` holds float window coordinates `(x_w, y_w, z_w)` of the three vertices. Depth at window point
-    `(x, y)` is `z0 + dz/dx (x - x0) + dz/dy (y - y0)`, exactly `z0` for a triangle of constant depth.
+    `(x, y)` is `z0 + dz/dx (x - x0) + dz/dy (y - y0)`: exactly `z0` for a triangle of constant depth.
     """
     x, y, z = win[..., 0], win[..., 1], win[..., 2]
     ex1, ey1, ez1 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0], z[:, 1] - z[:, 0]
     ex2, ey2, ez2 = x[:, 2] - x[:, 0], y[:, 2] - y[:, 0], z[:, 2] - z[:, 0]
-    area = ex1 * ey2 - ex2 * ey1
-    dzdx = safe_div(ez1 * ey2 - ez2 * ey1, area)
-    dzdy = safe_div(ex1 * ez2 - ex2 * ez1, area)
+    area = stable_mul(ex1, ey2) - stable_mul(ex2, ey1)
+    dzdx = safe_div(stable_mul(ez1, ey2) - stable_mul(ez2, ey1), area)
+    dzdy = safe_div(stable_mul(ex1, ez2) - stable_mul(ex2, ez1), area)
     return jnp.stack([z[:, 0], dzdx, dzdy, x[:, 0], y[:, 0]], axis=-1)
 
 
 def plane_depth(plane: Float[Array, "*S 5"], x: Float[Array, "*S"], y: Float[Array, "*S"]) -> Float[Array, "*S"]:
-    """Evaluate `depth_plane` planes at window points `(x, y)`, clamped below at 0."""
-    z = plane[..., 0] + plane[..., 1] * (x - plane[..., 3]) + plane[..., 2] * (y - plane[..., 4])
-    return jnp.maximum(z, 0)
+    """Evaluate `depth_plane` planes at window points `(x, y)`, clamped below at 0; bitwise
+    reproducible across programs (see `stable_mul`)."""
+    dz_x = stable_mul(plane[..., 1], x - plane[..., 3])
+    dz_y = stable_mul(plane[..., 2], y - plane[..., 4])
+    return jnp.maximum(plane[..., 0] + dz_x + dz_y, 0)

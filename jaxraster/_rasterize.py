@@ -31,7 +31,7 @@ from ._coverage import (
     setup_edges,
     snap,
 )
-from ._safe import safe_div
+from ._safe import safe_div, stable_mul
 
 _CHUNK_ELEMENTS = 2**22
 
@@ -67,7 +67,9 @@ def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Ar
     """Clip space to float window coordinates `(x_w, y_w, z_w)`; `w = 0` maps to NDC 0."""
     h, w = resolution
     x, y, z = (safe_div(clip[..., i], clip[..., 3]) for i in range(3))
-    return jnp.stack([(x + 1) * (w / 2), (1 - y) * (h / 2), z / 2 + 0.5], axis=-1)
+    # stable_mul: the same bits in every program (XLA may otherwise distribute and fuse into FMAs).
+    half_w, half_h = jnp.full_like(x, w / 2), jnp.full_like(y, h / 2)
+    return jnp.stack([stable_mul(x + 1, half_w), stable_mul(1 - y, half_h), z * 0.5 + 0.5], axis=-1)
 
 
 def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool):

@@ -1,5 +1,7 @@
-"""NaN-safe building blocks ("double where"): finite values and finite gradients everywhere."""
+"""Numerically safe building blocks: finite values and gradients everywhere ("double where"), and
+products that round the same in every compiled program."""
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -22,3 +24,24 @@ def safe_normalize(v: Float[ArrayLike, "... D"]) -> Float[Array, "... D"]:
     n2 = jnp.sum(v * v, axis=-1, keepdims=True)
     ok = n2 > tiny(v.dtype)
     return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), 0)
+
+
+def _split(x: Float[Array, "*S"]) -> tuple[Float[Array, "*S"], Float[Array, "*S"]]:
+    """`x = hi + lo` exactly, each with at most half the significand bits (12 of 24, or 27/26 of 53)."""
+    int_type, drop = (jnp.int64, 26) if x.dtype == jnp.float64 else (jnp.int32, 12)
+    bits = jax.lax.bitcast_convert_type(x, int_type)
+    hi = jax.lax.bitcast_convert_type(bits & ~((1 << drop) - 1), x.dtype)
+    return hi, x - hi
+
+
+def stable_mul(a: Float[Array, "*S"], b: Float[Array, "*S"]) -> Float[Array, "*S"]:
+    """`a * b` (to a few ulps) as a sum of four exact partial products.
+
+    XLA on CPU fuses multiplies and adds into FMAs where its fusion decisions allow, so `z + a * b`
+    can round differently in two programs (under `vmap`, or in another rasterizer path). With exact
+    partial products, an FMA and a separate multiply-add round the same: the result is bitwise
+    reproducible wherever it is compiled.
+    """
+    ah, al = _split(a)
+    bh, bl = _split(b)
+    return ((ah * bh + ah * bl) + al * bh) + al * bl

@@ -11,9 +11,11 @@ not stepping, i.e. the ideal line rounded half towards the start. Only the at mo
 `max(H, W)` steps that can be on screen are enumerated, so endpoints may lie far off screen.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-import equinox as eqx
+
+from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
 
 # Endpoints must satisfy -2**28 <= coordinate < 2**28: then every intermediate of the exact
 # int32 arithmetic below stays below 2**31.
@@ -156,32 +158,20 @@ def _draw(p0, p1, c0, c1, mask, image, depth, z0, z1, depth_bias, resolution):
     return out, new_depth.reshape(depth.shape)
 
 
-def _check_resolution(resolution):
-    if not (
-        isinstance(resolution, (tuple, list))
-        and len(resolution) == 2
-        and all(isinstance(r, int) and not isinstance(r, bool) for r in resolution)
-    ):
-        raise TypeError(f"`resolution` must be a tuple `(H, W)` of two Python ints, got {resolution!r}.")
-    if min(resolution) < 1:
-        raise ValueError(f"`resolution` must be positive, got {resolution!r}.")
-    return tuple(resolution)
-
-
-def _check_array(name, x, *, shape, kind):
-    """`jnp.asarray(x)` after checking its shape (`None` entries are free) and dtype kind."""
+def _check_array(x, name, shape, kind):
+    """`check_float_array` for other dtype kinds (`jnp.integer`, `jnp.bool_`)."""
     x = jnp.asarray(x)
-    if x.ndim != len(shape) or any(s is not None and s != t for s, t in zip(shape, x.shape)):
-        expected = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"`{name}` must have shape {expected}, got {x.shape}.")
     if not jnp.issubdtype(x.dtype, kind):
-        raise TypeError(f"`{name}` must have a {kind.__name__} dtype, got {x.dtype}.")
+        raise TypeError(f"{name} must be a {kind.__name__} array, got dtype {x.dtype}")
+    if x.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, x.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {x.shape}")
     return x
 
 
-def _check_same_dtype(name, x, ref_name, ref):
-    if x.dtype != ref.dtype:
-        raise TypeError(f"`{name}` has dtype {x.dtype} but `{ref_name}` has dtype {ref.dtype}; they must match.")
+def _check_dtype(name, dtype, ref_name, ref_dtype):
+    if dtype != ref_dtype:
+        raise TypeError(f"{name} has dtype {dtype} but {ref_name} has dtype {ref_dtype}; they must match")
 
 
 def _check_targets(image, depth, resolution, num_channels, dtype, dtype_name):
@@ -190,10 +180,10 @@ def _check_targets(image, depth, resolution, num_channels, dtype, dtype_name):
     if image is None:
         image = jnp.zeros((height, width, num_channels), dtype)
     else:
-        image = _check_array("image", image, shape=(height, width, num_channels), kind=jnp.floating)
-        _check_same_dtype("image", image, dtype_name, jnp.zeros((), dtype))
+        image = check_float_array(image, "image", (height, width, num_channels))
+        _check_dtype("image", image.dtype, dtype_name, dtype)
     if depth is not None:
-        depth = _check_array("depth", depth, shape=(height, width), kind=jnp.floating)
+        depth = check_float_array(depth, "depth", (height, width))
     return image, depth
 
 
@@ -254,34 +244,35 @@ def draw_segments(
 
     **Raises:**
 
-    `ValueError` or `TypeError` (naming the argument) for wrong shapes, dtypes or
-    `resolution`, or for `z0`/`z1` given without `depth` or vice versa.
+    `ValueError` or `TypeError` (naming the argument) for wrong shapes or dtypes, and
+    `ValueError` for a `resolution` that is not two positive ints of at most 16384, or for
+    `z0`/`z1` given without `depth` or vice versa.
     """
-    resolution = _check_resolution(resolution)
-    p0 = _check_array("p0", p0, shape=(None, 2), kind=jnp.integer)
+    resolution = check_resolution(resolution)
+    p0 = _check_array(p0, "p0", (None, 2), jnp.integer)
     n = p0.shape[0]
-    p1 = _check_array("p1", p1, shape=(n, 2), kind=jnp.integer)
-    c0 = _check_array("c0", c0, shape=(n, None), kind=jnp.floating)
-    c1 = _check_array("c1", c1, shape=c0.shape, kind=jnp.floating)
-    _check_same_dtype("c1", c1, "c0", c0)
+    p1 = _check_array(p1, "p1", (n, 2), jnp.integer)
+    c0 = check_float_array(c0, "c0", (n, None))
+    c1 = check_float_array(c1, "c1", c0.shape)
+    _check_dtype("c1", c1.dtype, "c0", c0.dtype)
     image, depth = _check_targets(image, depth, resolution, c0.shape[1], c0.dtype, "c0")
-    depth_bias = _check_array("depth_bias", depth_bias, shape=(), kind=jnp.floating)
+    depth_bias = check_float_array(depth_bias, "depth_bias", ())
     if mask is None:
         mask = jnp.ones((n,), bool)
     else:
-        mask = _check_array("mask", mask, shape=(n,), kind=jnp.bool_)
+        mask = _check_array(mask, "mask", (n,), jnp.bool_)
     if depth is None:
         if z0 is not None or z1 is not None:
-            raise ValueError("`z0` and `z1` are only used together with `depth`.")
+            raise ValueError("z0 and z1 are only used together with depth")
     else:
         if z0 is None or z1 is None:
-            raise ValueError("`depth` requires the endpoint depths `z0` and `z1`.")
-        z0 = _check_array("z0", z0, shape=(n,), kind=jnp.floating)
-        z1 = _check_array("z1", z1, shape=(n,), kind=jnp.floating)
-        _check_same_dtype("z0", z0, "depth", depth)
-        _check_same_dtype("z1", z1, "depth", depth)
+            raise ValueError("depth requires the endpoint depths z0 and z1")
+        z0 = check_float_array(z0, "z0", (n,))
+        z1 = check_float_array(z1, "z1", (n,))
+        _check_dtype("z0", z0.dtype, "depth", depth.dtype)
+        _check_dtype("z1", z1.dtype, "depth", depth.dtype)
     bad = jnp.any((p0 < -_COORD_LIMIT) | (p0 >= _COORD_LIMIT) | (p1 < -_COORD_LIMIT) | (p1 >= _COORD_LIMIT))
-    p0, p1 = eqx.error_if((p0, p1), bad, "draw_segments: `p0`/`p1` coordinates must lie in [-2**28, 2**28).")
+    p0, p1 = eqx.error_if((p0, p1), bad, "p0 and p1 coordinates must lie in [-2**28, 2**28)")
     return _draw(
         p0.astype(jnp.int32), p1.astype(jnp.int32), c0, c1, mask, image, depth, z0, z1, depth_bias, resolution
     )
@@ -327,11 +318,14 @@ def wireframe(
     coordinates `x_w = (x/w + 1) W/2`, `y_w = (1 - y/w) H/2` (row 0 at the top), clamped to
     `[-2**20, 2**20]` (this only bends edges whose window coordinates leave that range), and
     drawn with `draw_segments` between the pixels `(floor(x_w), floor(y_w))`. Colors are
-    interpolated linearly in clip space by the near clip, then along the drawn segment.
+    interpolated linearly in clip space by the near clip, then along the drawn segment;
+    window depth is interpolated along the drawn segment, which is exact for a projected
+    line up to the snapping of its endpoints to pixels.
 
     **Arguments:**
 
-    - `pos_clip`: `(V, 4)` float clip-space positions `(x, y, z, w)`.
+    - `pos_clip`: `(V, 4)` float clip-space positions `(x, y, z, w)`, finite (checked at run
+        time).
     - `faces`: `(F, 3)` integer vertex indices in `[0, V)` (checked at run time).
     - `resolution`: `(H, W)` Python ints. Keyword only argument.
     - `colors`: optional `(V, C)` float per-vertex colors; white `(V, 3)` ones of
@@ -353,24 +347,24 @@ def wireframe(
 
     **Raises:**
 
-    `ValueError` or `TypeError` (naming the argument) for wrong shapes, dtypes or
-    `resolution`.
+    `ValueError` or `TypeError` (naming the argument) for wrong shapes or dtypes, and
+    `ValueError` for a `resolution` that is not two positive ints of at most 16384.
     """
-    resolution = _check_resolution(resolution)
+    resolution = check_resolution(resolution)
     height, width = resolution
-    pos_clip = _check_array("pos_clip", pos_clip, shape=(None, 4), kind=jnp.floating)
+    pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     num_vertices = pos_clip.shape[0]
-    faces = _check_array("faces", faces, shape=(None, 3), kind=jnp.integer)
+    faces = check_faces(faces)
     if colors is None:
         colors = jnp.ones((num_vertices, 3), pos_clip.dtype)
     else:
-        colors = _check_array("colors", colors, shape=(num_vertices, None), kind=jnp.floating)
+        colors = check_float_array(colors, "colors", (num_vertices, None))
     image, depth = _check_targets(image, depth, resolution, colors.shape[1], colors.dtype, "colors")
-    depth_bias = _check_array("depth_bias", depth_bias, shape=(), kind=jnp.floating)
+    depth_bias = check_float_array(depth_bias, "depth_bias", ())
     if depth is not None:
-        _check_same_dtype("depth", depth, "pos_clip", pos_clip)
-    faces = eqx.error_if(faces, jnp.any((faces < 0) | (faces >= num_vertices)), "wireframe: `faces` out of range.")
-    edges, first = _unique_edges(faces.astype(jnp.int32))
+        _check_dtype("depth", depth.dtype, "pos_clip", pos_clip.dtype)
+    pos_clip = finite_or_error(pos_clip, "pos_clip")
+    edges, first = _unique_edges(indices_or_error(faces, num_vertices))
     p, q = pos_clip[edges[:, 0]], pos_clip[edges[:, 1]]
     cp, cq = colors[edges[:, 0]], colors[edges[:, 1]]
     # Signed distance to the near plane z = -w; clip at the crossing p + t (q - p).
@@ -380,7 +374,7 @@ def wireframe(
     cut, c_cut = p + t * (q - p), cp + t.astype(colors.dtype) * (cq - cp)
     p, cp = jnp.where((dp >= 0)[:, None], p, cut), jnp.where((dp >= 0)[:, None], cp, c_cut)
     q, cq = jnp.where((dq >= 0)[:, None], q, cut), jnp.where((dq >= 0)[:, None], cq, c_cut)
-    # Degenerate projections (w <= 0 after clipping, non-finite input) are not drawn.
+    # Degenerate projections (w <= 0 after clipping, or x/w overflowing) are not drawn.
     ok = first & ((dp >= 0) | (dq >= 0)) & (p[:, 3] > 0) & (q[:, 3] > 0)
 
     def window(v):

@@ -8,6 +8,17 @@ import numpy as np
 SUB = 256
 
 
+def stable_mul_np(a, b):
+    """numpy twin of `jaxraster._safe.stable_mul`: four exact partial products, summed in order."""
+    a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b, dtype=np.asarray(a).dtype))
+    ints, drop = (np.int64, 26) if a.dtype == np.float64 else (np.int32, 12)
+    mask = ints(~((1 << drop) - 1))
+    ah = (a.view(ints) & mask).view(a.dtype)
+    bh = (np.ascontiguousarray(b).view(ints) & mask).view(a.dtype)
+    al, bl = a - ah, b - bh
+    return ((ah * bh + ah * bl) + al * bh) + al * bl
+
+
 def snap_np(pos_clip, resolution):
     """Window coordinates in 1/256 px, replicating the library's float ops in numpy (same dtype)."""
     h, w = resolution
@@ -15,8 +26,8 @@ def snap_np(pos_clip, resolution):
     one = p.dtype.type(1)
     x = p[:, 0] / p[:, 3]
     y = p[:, 1] / p[:, 3]
-    xs = np.round((x + one) * p.dtype.type(w * SUB // 2))
-    ys = np.round((one - y) * p.dtype.type(h * SUB // 2))
+    xs = np.round(stable_mul_np(x + one, p.dtype.type(w * SUB // 2)))
+    ys = np.round(stable_mul_np(one - y, p.dtype.type(h * SUB // 2)))
     return xs.astype(np.int64), ys.astype(np.int64)
 
 

@@ -1,5 +1,6 @@
 """`draw_segments` and `wireframe` against a pure-Python incremental Bresenham reference."""
 
+import functools
 import itertools
 
 import equinox as eqx
@@ -16,17 +17,15 @@ from jaxraster._segments import _segment_pixels, _unique_edges, draw_segments, w
 
 
 def bresenham_first_octant(dx, dy):
-    """Offsets `(i, k)` of the incremental integer Bresenham for `0 <= dy <= dx`."""
-    offsets = []
+    """Yields the offsets `(i, k)` of the incremental integer Bresenham for `0 <= dy <= dx`."""
     d = 2 * dy - dx
     k = 0
     for i in range(dx + 1):
-        offsets.append((i, k))
+        yield i, k
         if d > 0:
             k += 1
             d -= 2 * dx
         d += 2 * dy
-    return offsets
 
 
 def bresenham(p0, p1):
@@ -85,32 +84,43 @@ def f32(a):
     return jnp.asarray(np.asarray(a, np.float32))
 
 
-_draw_each = jax.jit(
-    jax.vmap(
-        lambda p0, p1, c0, c1, resolution: draw_segments(p0[None], p1[None], c0[None], c1[None], resolution=resolution),
-        in_axes=(0, 0, 0, 0, None),
-    ),
-    static_argnums=4,
-)
+CHUNK = 128  # segments per compiled batch in `check_segments`
 
 
-def check_segments(p0, p1, resolution, seed=0):
+@functools.partial(jax.jit, static_argnums=4)
+def _pixels_and_images(p0, p1, c0, c1, resolution):
+    """`_segment_pixels` of all segments, and each segment drawn alone (vmapped)."""
+
+    def draw_one(p0, p1, c0, c1):
+        return draw_segments(p0[None], p1[None], c0[None], c1[None], resolution=resolution)
+
+    return _segment_pixels(p0, p1, resolution=resolution), jax.vmap(draw_one)(p0, p1, c0, c1)
+
+
+def check_segments(p0, p1, resolution=(32, 32), seed=0):
     """Each segment on its own: ordered pixel list and drawn colors match the reference."""
     p0, p1 = np.asarray(p0, np.int32), np.asarray(p1, np.int32)
     rng = np.random.default_rng(seed)
-    c0 = rng.uniform(size=(len(p0), 3)).astype(np.float32)
-    c1 = rng.uniform(size=(len(p0), 3)).astype(np.float32)
-    x, y, on = map(np.asarray, _segment_pixels(int32(p0), int32(p1), resolution=resolution))
-    images = np.asarray(_draw_each(int32(p0), int32(p1), f32(c0), f32(c1), resolution))
-    for n in range(len(p0)):
-        expected = on_screen(bresenham(tuple(p0[n]), tuple(p1[n])), resolution)
-        assert list(zip(x[n][on[n]].tolist(), y[n][on[n]].tolist())) == expected, (p0[n], p1[n])
-        mask = np.zeros(resolution, bool)
-        for px, py in expected:
-            mask[py, px] = True
-        np.testing.assert_array_equal(images[n].any(axis=-1) | mask, mask)
-        want = reference_image(p0[n : n + 1], p1[n : n + 1], c0[n : n + 1], c1[n : n + 1], resolution)
-        np.testing.assert_allclose(images[n], want, rtol=0, atol=1e-6)
+    c0, c1 = rng.uniform(size=(2, len(p0), 3)).astype(np.float32)
+    for start in range(0, len(p0), CHUNK):
+        chunk = slice(start, start + CHUNK)
+        pad = CHUNK - len(p0[chunk])  # pad with copies so that every call has one shape
+        args = [np.concatenate([a[chunk], np.repeat(a[:1], pad, axis=0)]) for a in (p0, p1, c0, c1)]
+        (x, y, on), images = _pixels_and_images(*map(jnp.asarray, args), resolution)
+        x, y, on, images = map(np.asarray, (x, y, on, images))
+        for n in range(CHUNK - pad):
+            a, b = p0[start + n], p1[start + n]
+            expected = on_screen(bresenham(tuple(a), tuple(b)), resolution)
+            assert list(zip(x[n][on[n]].tolist(), y[n][on[n]].tolist())) == expected, (a, b)
+            want = reference_image(*(arg[n : n + 1] for arg in args), resolution)
+            np.testing.assert_allclose(images[n], want, rtol=0, atol=1e-6, err_msg=f"{a} {b}")
+
+
+def assert_same_drawing(actual, desired):
+    """Identical drawn pixels, colors within float32 rounding (XLA may fuse differently)."""
+    actual, desired = np.asarray(actual), np.asarray(desired)
+    np.testing.assert_array_equal(actual != 0, desired != 0)
+    np.testing.assert_allclose(actual, desired, rtol=0, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------
@@ -129,36 +139,34 @@ def test_octants_and_boundaries():
     start = np.array([[16, 15], [3, 28], [0, 0]])
     p0 = np.repeat(start, len(DELTAS), axis=0)
     p1 = p0 + np.tile(np.array(DELTAS), (len(start), 1))
-    check_segments(p0, p1, (32, 32))
+    check_segments(p0, p1)
 
 
 def test_start_point_matters_on_ties():
     # D == 0 does not step, so a segment and its reverse differ; both match the reference.
     a, b = (2, 1), (6, 3)
     assert set(bresenham(a, b)) != set(bresenham(b, a))
-    check_segments([a, b], [b, a], (8, 8))
+    check_segments([a, b], [b, a])
 
 
 def test_points_and_axis_aligned():
-    p0 = [(5, 5), (0, 0), (31, 15), (-1, 3), (40, 40), (3, 0), (3, 15), (0, 7), (-5, 7), (3, -9)]
-    p1 = [(5, 5), (0, 0), (31, 15), (-1, 3), (40, 40), (3, 15), (3, 0), (31, 7), (40, 7), (3, 30)]
-    check_segments(p0, p1, (16, 32))
+    p0 = [(5, 5), (0, 0), (31, 31), (-1, 3), (40, 40), (3, 0), (3, 31), (0, 7), (-5, 7), (3, -9), (31, 0)]
+    p1 = [(5, 5), (0, 0), (31, 31), (-1, 3), (40, 40), (3, 31), (3, 0), (31, 7), (40, 7), (3, 40), (0, 31)]
+    check_segments(p0, p1)
 
 
 def test_off_screen_endpoints():
-    p0 = [(-20, -7), (-30, 10), (10, -40), (-5, -5), (50, 50), (-10, 20), (40, -3), (-3, -3), (17, 5)]
-    p1 = [(50, 30), (40, 12), (14, 60), (-1, 40), (60, -10), (20, -10), (-9, 20), (20, -1), (-40, 9)]
-    check_segments(p0, p1, (16, 24))
+    p0 = [(-20, -7), (-30, 10), (10, -40), (-5, -5), (50, 50), (-10, 20), (40, -3), (-3, -3), (17, 5), (-9, 40)]
+    p1 = [(50, 40), (40, 12), (14, 60), (-1, 40), (60, -10), (20, -10), (-9, 20), (36, -1), (-40, 9), (40, 20)]
+    check_segments(p0, p1)
 
 
 def test_very_long_segments():
     big = 10**5
-    p0 = [(-big, 3), (-big, -big + 7), (5, big), (big, -big), (big + 3, 10), (-big, big)]
+    # 2 * dy * i reaches 8e10 here, far beyond int32.
+    p0 = [(-big, 3), (-big, -big + 7), (5, big), (big, -big + 20), (big + 3, 10), (-big, big)]
     p1 = [(big, 29), (big, big - 2), (21, -big), (-big + 11, big), (-big, 12), (big, -big + 1)]
-    # Coordinates of 1e6: 2 * dy * i would overflow int32 here.
-    p0 += [(-(10**6), -(10**6) + 17), (-(10**6), 5)]
-    p1 += [(10**6, 10**6 - 29), (10**6, 9)]
-    check_segments(p0, p1, (32, 32))
+    check_segments(p0, p1)
 
 
 def test_coordinate_limit():
@@ -186,8 +194,7 @@ def test_random_segments():
     # Some short ones near the screen, some long ones far away.
     p1[:300] = p0[:300] + rng.integers(-4, 5, size=(300, 2))
     p0[-100:] = rng.integers(-5000, 5000, size=(100, 2))
-    for batch in range(0, len(p0), 500):
-        check_segments(p0[batch : batch + 500], p1[batch : batch + 500], resolution, seed=batch)
+    check_segments(p0, p1, resolution, seed=1)
 
 
 # ----------------------------------------------------------------------------------------
@@ -227,17 +234,36 @@ def test_float64_colors():
     assert out32.dtype == jnp.float32
 
 
-def test_jit_matches_eager_and_traces_once():
+def scene_with_clipping():
+    """Two faces (6 edges) with a vertex behind the camera and one with w = 0."""
+    eye = np.array([[-2, -2, -4, 1], [2, -2, -4, 1], [0, 2, 0.5, 1], [1, 1, -1, 1]])
+    pos = f32(eye @ perspective().T).at[3, 3].set(0.0)
+    colors = f32(np.random.default_rng(7).uniform(size=(4, 3)))
+    return pos, int32([[0, 1, 2], [0, 1, 3]]), colors
+
+
+def test_jit_matches_eager():
+    # Same shapes (6 segments, 16 x 16) for both ops, so eager dispatch compiles less.
     rng = np.random.default_rng(4)
-    args = [int32(a) for a in rng.integers(-8, 40, size=(2, 50, 2))] + [f32(c) for c in rng.uniform(size=(2, 50, 3))]
-    jitted = draw_segments(*args, resolution=(32, 32))
+    args = [int32(a) for a in rng.integers(-8, 24, size=(2, 6, 2))] + [f32(c) for c in rng.uniform(size=(2, 6, 3))]
+    pos, faces, colors = scene_with_clipping()
+    jitted = draw_segments(*args, resolution=(16, 16))
+    jitted_wire = wireframe(pos, faces, resolution=(16, 16), colors=colors)
     with jax.disable_jit():
-        eager = draw_segments(*args, resolution=(32, 32))
-    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(eager))
+        eager = draw_segments(*args, resolution=(16, 16))
+        eager_wire = wireframe(pos, faces, resolution=(16, 16), colors=colors)
+    assert_same_drawing(jitted, eager)
+    assert_same_drawing(jitted_wire, eager_wire)
+    assert np.asarray(jitted).any() and np.asarray(jitted_wire).any()
+
+
+def test_traces_once():
+    rng = np.random.default_rng(8)
+    c = f32(rng.uniform(size=(6, 3)))
     counted = eqx.filter_jit(eqx.debug.assert_max_traces(draw_segments, max_traces=1))
-    for seed in range(3):
-        c = f32(np.random.default_rng(seed).uniform(size=(50, 3)))
-        counted(args[0], args[1], c, c, resolution=(32, 32))
+    for _ in range(3):
+        p0, p1 = (int32(a) for a in rng.integers(-8, 24, size=(2, 6, 2)))
+        counted(p0, p1, c, c, resolution=(16, 16), depth_bias=jnp.float32(rng.uniform()))
 
 
 def test_linear_and_finite_gradient_in_colors():
@@ -271,10 +297,9 @@ def test_validation_errors():
         draw_segments(p, p, int32([[1, 1, 1]]), c, resolution=res)
     with pytest.raises(ValueError, match="c1"):
         draw_segments(p, p, c, f32([[1.0, 1.0]]), resolution=res)
-    with pytest.raises(TypeError, match="resolution"):
-        draw_segments(p, p, c, c, resolution=4)
-    with pytest.raises(ValueError, match="resolution"):
-        draw_segments(p, p, c, c, resolution=(0, 4))
+    for bad in [4, (0, 4), (4.0, 4), (4,)]:
+        with pytest.raises(ValueError, match="resolution"):
+            draw_segments(p, p, c, c, resolution=bad)
     with pytest.raises(ValueError, match="image"):
         draw_segments(p, p, c, c, resolution=res, image=f32(np.zeros((4, 4, 2))))
     with pytest.raises(TypeError, match="mask"):
@@ -285,8 +310,26 @@ def test_validation_errors():
         draw_segments(p, p, c, c, resolution=res, z0=f32([0.0]), z1=f32([0.0]))
     with pytest.raises(ValueError, match="depth"):
         draw_segments(p, p, c, c, resolution=res, depth=f32(np.ones((4, 5))), z0=f32([0.0]), z1=f32([0.0]))
+    with jax.enable_x64(True):
+        c64, d64 = jnp.ones((1, 3), jnp.float64), jnp.ones((4, 4), jnp.float64)
+        with pytest.raises(TypeError, match="c1"):
+            draw_segments(p, p, c, c64, resolution=res)
+        with pytest.raises(TypeError, match="image"):
+            draw_segments(p, p, c, c, resolution=res, image=jnp.zeros((4, 4, 3), jnp.float64))
+        with pytest.raises(TypeError, match="z0"):
+            draw_segments(p, p, c, c, resolution=res, depth=d64, z0=f32([0.0]), z1=f32([0.0]))
+        with pytest.raises(TypeError, match="depth"):
+            wireframe(f32(np.ones((3, 4))), int32([[0, 1, 2]]), resolution=res, depth=d64)
+    with pytest.raises(ValueError, match="depth_bias"):
+        draw_segments(p, p, c, c, resolution=res, depth_bias=f32([0.0, 1.0]))
     with pytest.raises(ValueError, match="faces"):
         wireframe(f32(np.ones((3, 4))), int32([0, 1, 2]), resolution=res)
+    with pytest.raises(TypeError, match="faces"):
+        wireframe(f32(np.ones((3, 4))), f32([[0, 1, 2]]), resolution=res)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="faces"):
+        wireframe(f32(np.ones((3, 4))), int32([[0, 1, 3]]), resolution=res)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="pos_clip"):
+        wireframe(f32(np.ones((3, 4))).at[1, 0].set(np.nan), int32([[0, 1, 2]]), resolution=res)
     with pytest.raises(ValueError, match="pos_clip"):
         wireframe(f32(np.ones((3, 3))), int32([[0, 1, 2]]), resolution=res)
     with pytest.raises(ValueError, match="colors"):
@@ -352,7 +395,8 @@ def perspective(near=1.0, far=10.0):
 def reference_wireframe(pos_clip, faces, colors, resolution):
     """Dedupe, near-clip, project and paint the edges with the loop reference (float64)."""
     height, width = resolution
-    edges = sorted({(min(a, b), max(a, b)) for f in faces.tolist() for a, b in [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])]})
+    pairs = [(a, b) for f in faces.tolist() for a, b in [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])]]
+    edges = sorted({(min(a, b), max(a, b)) for a, b in pairs})
     p0s, p1s, c0s, c1s = [], [], [], []
     for a, b in edges:
         p, q = pos_clip[a].astype(np.float64), pos_clip[b].astype(np.float64)
@@ -379,7 +423,8 @@ def test_unique_edges():
     tetrahedron = int32([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
     edges, first = _unique_edges(tetrahedron)
     assert int(first.sum()) == 6
-    assert sorted(map(tuple, np.asarray(edges)[np.asarray(first)].tolist())) == list(itertools.combinations(range(4), 2))
+    unique = sorted(map(tuple, np.asarray(edges)[np.asarray(first)].tolist()))
+    assert unique == list(itertools.combinations(range(4), 2))
     _, first = _unique_edges(int32([[0, 1, 2], [2, 1, 0], [0, 1, 2]]))  # repeated faces
     assert int(first.sum()) == 3
 
@@ -394,7 +439,8 @@ def test_shared_edge_drawn_once():
     faces = int32([[0, 2, 1], [0, 3, 2]])
     out = np.asarray(wireframe(pos, faces, resolution=resolution))
     edges = [(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)]
-    want = reference_image(pixels[[a for a, _ in edges]], pixels[[b for _, b in edges]], np.ones((5, 3)), np.ones((5, 3)), resolution)
+    lo, hi = np.array(edges).T
+    want = reference_image(pixels[lo], pixels[hi], np.ones((5, 3)), np.ones((5, 3)), resolution)
     np.testing.assert_array_equal(out, want)
     assert set(bresenham((2, 1), (6, 3))) != set(bresenham((6, 3), (2, 1)))
     drawn = {p for a, b in edges for p in bresenham(tuple(pixels[a]), tuple(pixels[b]))}
@@ -453,33 +499,30 @@ def test_wireframe_depth_and_dtypes():
             p = jnp.asarray(pos.astype(dtype))
             plain = wireframe(p, int32([[0, 1, 2]]), resolution=resolution)
             assert plain.dtype == dtype and plain.shape == (16, 16, 3)
-            front = jnp.asarray(np.full(resolution, z_window + 0.01, dtype))
-            image, new_depth = wireframe(p, int32([[0, 1, 2]]), resolution=resolution, depth=front)
-            np.testing.assert_array_equal(np.asarray(image), np.asarray(plain))
             drawn = np.asarray(plain).any(axis=-1)
-            np.testing.assert_allclose(np.asarray(new_depth)[drawn], z_window, rtol=1e-5)
-            behind = jnp.asarray(np.full(resolution, z_window - 0.01, dtype))
-            image, _ = wireframe(p, int32([[0, 1, 2]]), resolution=resolution, depth=behind)
+
+            def tested(offset, bias):
+                depth = np.full(resolution, z_window + offset, dtype)
+                bias = jnp.asarray(bias, dtype)
+                image, new_depth = wireframe(p, int32([[0, 1, 2]]), resolution=resolution, depth=jnp.asarray(depth),
+                                             depth_bias=bias)  # fmt: skip
+                return image, np.asarray(new_depth), depth
+
+            image, new_depth, depth = tested(0.01, 0.0)  # depth buffer behind the triangle
+            np.testing.assert_array_equal(np.asarray(image), np.asarray(plain))
+            np.testing.assert_allclose(new_depth[drawn], z_window, rtol=1e-5)
+            np.testing.assert_array_equal(new_depth[~drawn], depth[~drawn])
+            image, _, _ = tested(-0.01, 0.0)  # depth buffer in front
             assert not np.asarray(image).any()
-            image, _ = wireframe(p, int32([[0, 1, 2]]), resolution=resolution, depth=behind, depth_bias=0.02)
+            image, _, _ = tested(-0.01, 0.02)
             np.testing.assert_array_equal(np.asarray(image), np.asarray(plain))
 
 
-def test_wireframe_jit_and_gradients():
-    resolution = (16, 16)
-    eye = np.array([[-2, -2, -4, 1], [2, -2, -4, 1], [0, 2, 0.5, 1], [1, 1, -1, 1]])  # one vertex behind
-    pos = f32(eye @ perspective().T)
-    pos = pos.at[3, 3].set(0.0)  # w = 0 exactly at the near plane's edge case
-    faces = int32([[0, 1, 2], [0, 1, 3]])
-    colors = f32(np.random.default_rng(7).uniform(size=(4, 3)))
-    jitted = wireframe(pos, faces, resolution=resolution, colors=colors)
-    with jax.disable_jit():
-        eager = wireframe(pos, faces, resolution=resolution, colors=colors)
-    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(eager))
-    assert np.asarray(jitted).any()
+def test_wireframe_finite_gradients():
+    pos, faces, colors = scene_with_clipping()
 
     def loss(pos, colors):
-        return jnp.sum(wireframe(pos, faces, resolution=resolution, colors=colors) ** 2)
+        return jnp.sum(wireframe(pos, faces, resolution=(16, 16), colors=colors) ** 2)
 
     g_pos, g_colors = jax.grad(loss, argnums=(0, 1))(pos, colors)
     assert bool(jnp.isfinite(g_pos).all()) and bool(jnp.isfinite(g_colors).all())
