@@ -122,6 +122,12 @@ def inside_edge(row: tuple, col: tuple, owns: Bool[Array, "*S"]) -> Bool[Array, 
     return greater(row, col) | (equal(row, col) & owns)
 
 
+def pixel_centres(resolution: tuple[int, int], dtype) -> tuple[Array, Array]:
+    """Window coordinates of pixel centres: `x (1, W)` and `y (H, 1)`."""
+    h, w = resolution
+    return (jnp.arange(w, dtype=dtype) + 0.5)[None, :], (jnp.arange(h, dtype=dtype) + 0.5)[:, None]
+
+
 def depth_plane(win: Float[Array, "S 3 3"]) -> Float[Array, "S 5"]:
     """Screen-space plane of window depth through each triangle, as `(z0, dz/dx, dz/dy, x0, y0)`.
 

@@ -9,8 +9,8 @@ The pipeline, per call:
 4. compute, differentiably and only for the winners, barycentrics with respect to the *original*
    triangle (2D homogeneous rasterization, Olano and Greer 1997) and window depth.
 
-Step 3 here is the reference method: every pixel against every live sub-triangle, in chunks whose
-intermediate arrays stay below `_CHUNK_ELEMENTS` elements.
+Step 3 streams candidate fragments (`_visibility.resolve_stream`); `rasterize_reference` runs the
+same pipeline with the all-pairs reference resolver, the oracle of the tests.
 """
 
 import equinox as eqx
@@ -20,21 +20,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
 from ._clip import MAX_SUB, clip_triangles
-from ._coverage import (
-    SUBPIXEL,
-    Edges,
-    col_terms,
-    depth_plane,
-    inside_edge,
-    plane_depth,
-    row_terms,
-    setup_edges,
-    snap,
-)
+from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
-
-_CHUNK_ELEMENTS = 2**22
-
+from ._visibility import resolve_all_pairs, resolve_stream
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -92,54 +80,6 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges)
 
 
-def _pixel_centres(resolution: tuple[int, int], dtype) -> tuple[Array, Array]:
-    """Window coordinates of pixel centres: `x (1, W)` and `y (H, 1)`."""
-    h, w = resolution
-    return (
-        (jnp.arange(w, dtype=dtype) + 0.5)[None, :],
-        (jnp.arange(h, dtype=dtype) + 0.5)[:, None],
-    )
-
-
-def _resolve_reference(sub: _SubTriangles, planes: Float[Array, "S 5"], resolution: tuple[int, int]):
-    """Winning sub-triangle per pixel, `(H, W)` int32 (`-1`: none), by testing every pixel.
-
-    Live sub-triangles are visited in index order (so in triangle-id order), `chunk` at a time; a
-    fragment replaces the stored one only when strictly nearer, so exact depth ties keep the lower id.
-    """
-    h, w = resolution
-    num = sub.live.shape[0]
-    chunk = max(1, min(num, _CHUNK_ELEMENTS // (h * w)))
-    order = jnp.argsort(~sub.live, stable=True).astype(jnp.int32)
-    order = jnp.concatenate([order, jnp.zeros(-num % chunk, jnp.int32)])
-    n_live = jnp.sum(sub.live, dtype=jnp.int32)
-    rows, cols = jnp.arange(h, dtype=jnp.int32), jnp.arange(w, dtype=jnp.int32)
-    xc, yc = _pixel_centres(resolution, planes.dtype)
-
-    def body(state):
-        start, best_z, best_id = state
-        idx = jax.lax.dynamic_slice(order, (start,), (chunk,))
-        alive = start + jnp.arange(chunk) < n_live
-        e = jax.tree.map(lambda a: a[idx], sub.edges)
-        r, c = row_terms(e, rows), col_terms(e, cols)
-        inside = alive[:, None, None]
-        for k in range(3):
-            inside &= inside_edge(
-                (r[0][:, k, :, None], r[1][:, k, :, None]),
-                (c[0][:, k, None, :], c[1][:, k, None, :]),
-                e.owns[:, k, None, None],
-            )
-        z = jnp.where(inside, plane_depth(planes[idx][:, None, None, :], xc[None], yc[None]), jnp.inf)
-        k = jnp.argmin(z, axis=0)
-        z_min = jnp.take_along_axis(z, k[None], axis=0)[0]
-        nearer = z_min < best_z
-        return start + chunk, jnp.where(nearer, z_min, best_z), jnp.where(nearer, idx[k], best_id)
-
-    init = (jnp.int32(0), jnp.ones((h, w), planes.dtype), jnp.full((h, w), -1, jnp.int32))
-    _, _, best = jax.lax.while_loop(lambda s: s[0] < n_live, body, init)
-    return best
-
-
 def _fragments(
     sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, planes, resolution
 ) -> Fragments:
@@ -148,7 +88,7 @@ def _fragments(
     hit = sub_id >= 0
     s = jnp.where(hit, sub_id, 0)
     tri = tri_clip[s // MAX_SUB]  # (H, W, 3, 4)
-    xc, yc = _pixel_centres(resolution, tri_clip.dtype)
+    xc, yc = pixel_centres(resolution, tri_clip.dtype)
     xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
     x, y, ww = tri[..., 0], tri[..., 1], tri[..., 3]
     j, k = jnp.array([1, 2, 0]), jnp.array([2, 0, 1])
@@ -204,6 +144,22 @@ def rasterize(
 
     NaN or inf positions and out-of-range face indices raise a runtime error (also under `jit`).
     """
+    return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_stream)
+
+
+@eqx.filter_jit
+def rasterize_reference(
+    pos_clip: Float[ArrayLike, "V 4"],
+    faces: Int[ArrayLike, "F 3"],
+    *,
+    resolution: tuple[int, int],
+    cull_backfaces: bool = False,
+) -> Fragments:
+    """`rasterize` with the O(pixels x triangles) reference resolver: the same output, bit for bit."""
+    return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_all_pairs)
+
+
+def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
     resolution = check_resolution(resolution)
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
@@ -214,5 +170,6 @@ def rasterize(
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
     planes = depth_plane(sub.window)
-    sub_id = _resolve_reference(jax.lax.stop_gradient(sub), jax.lax.stop_gradient(planes), resolution)
+    edges, frozen = jax.lax.stop_gradient((sub.edges, planes))
+    sub_id = resolve(edges, frozen, sub.live, resolution)
     return _fragments(sub_id, tri_clip, sub, planes, resolution)

@@ -1,0 +1,88 @@
+"""The fast stream resolver against the all-pairs reference resolver: identical output, bit for bit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import jaxraster as jr
+from jaxraster._rasterize import rasterize_reference
+from jaxraster._visibility import _BLOCK
+
+
+def _assert_same(pos, faces, resolution, **kw):
+    fast = jr.rasterize(pos, faces, resolution=resolution, **kw)
+    ref = rasterize_reference(pos, faces, resolution=resolution, **kw)
+    np.testing.assert_array_equal(fast.triangle_id, ref.triangle_id)
+    np.testing.assert_array_equal(fast.depth, ref.depth)
+    np.testing.assert_allclose(fast.bary, ref.bary, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fast.bary_screen, ref.bary_screen, rtol=0, atol=1e-6)
+    return fast
+
+
+def _random_soup(seed, n, spread, size):
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform(-spread, spread, size=(n, 1, 2))
+    xy = centre + size * rng.normal(size=(n, 3, 2))
+    z = rng.uniform(-1.1, 1.1, size=(n, 3, 1))  # some beyond the far plane
+    w = rng.uniform(0.5, 2.0, size=(n, 3, 1))
+    pos = np.concatenate([xy * w, z * w, w], -1).reshape(-1, 4).astype(np.float32)
+    return pos, np.arange(3 * n).reshape(n, 3)
+
+
+@pytest.mark.parametrize("size", [0.01, 0.05, 0.3, 2.0])
+def test_random_soups(size):
+    """Overlapping random triangles from sub-pixel to far larger than the screen."""
+    pos, faces = _random_soup(int(size * 100), 300, 1.2, size)
+    _assert_same(pos, faces, (45, 61))
+
+
+def test_duplicates_and_ties():
+    """Duplicated triangles (exact depth ties) and constant-depth layers: lower id wins in both."""
+    pos, faces = _random_soup(7, 80, 1.0, 0.4)
+    pos = np.concatenate([pos, pos])
+    pos[:, 2] = np.round(pos[:, 2] / pos[:, 3] * 4) / 4 * pos[:, 3]
+    faces = np.concatenate([faces, faces + 240, faces[::-1]])
+    _assert_same(pos, faces, (40, 40))
+
+
+def test_mesh_many_blocks_and_culling():
+    """A 5k-face sphere: more candidates than one stream block."""
+    mesh = trimesh.creation.icosphere(subdivisions=4)
+    view = jr.look_at(jnp.array([0.3, 0.4, 2.6]), jnp.zeros(3), jnp.array([0.0, 1.0, 0.0]))
+    proj = jr.perspective(0.9, 1.0, 0.1, 10.0)
+    pos = jr.to_clip(jnp.asarray(mesh.vertices, jnp.float32), jnp.eye(4), view, proj)
+    faces = jnp.asarray(mesh.faces, jnp.int32)
+    frags = _assert_same(pos, faces, (192, 192))
+    assert (np.asarray(frags.triangle_id) >= 0).mean() > 0.4
+    _assert_same(pos, faces, (128, 128), cull_backfaces=True)
+
+
+def test_full_screen_and_clipped():
+    """Full-screen triangle pair, a huge clipped ground plane, and guard-band clipping."""
+    pos = np.array(
+        [[-1, -1, 0.5, 1], [1, -1, 0.5, 1], [1, 1, 0.5, 1], [-1, 1, 0.5, 1],  # full-screen quad
+         [-50, -1, 50, -49], [50, -1, 50, -49], [0, -1, -30, 31],  # ground plane crossing near
+         [-3e5, -0.5, 0.0, 1], [3e5, -0.4, 0.0, 1], [0, 3e5, 0.2, 1]],  # beyond the guard band
+        np.float32,
+    )
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [7, 8, 9]])
+    _assert_same(pos, faces, (192, 256))
+    n_candidates = 192 * 256 * 3
+    assert n_candidates > _BLOCK  # the exact-limb class runs several blocks
+
+
+def test_vmap_stream():
+    pos = jnp.stack([_random_soup(s, 50, 1.0, 0.3)[0] for s in range(3)])
+    faces = _random_soup(0, 50, 1.0, 0.3)[1]
+    batched = jax.vmap(lambda p: jr.rasterize(p, faces, resolution=(32, 32)))(pos)
+    for i in range(3):
+        ref = rasterize_reference(pos[i], faces, resolution=(32, 32))
+        np.testing.assert_array_equal(batched.triangle_id[i], ref.triangle_id)
+        np.testing.assert_array_equal(batched.depth[i], ref.depth)
+
+
+def test_float64_stream(x64):
+    pos, faces = _random_soup(3, 200, 1.2, 0.2)
+    _assert_same(jnp.asarray(pos, jnp.float64), faces, (37, 50))
