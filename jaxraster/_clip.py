@@ -10,6 +10,7 @@ The guard band keeps snapped window coordinates within `GUARD_PX` pixels of the 
 the integers of the exact edge functions (see `_coverage.py`).
 """
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -19,29 +20,25 @@ GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
 MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
 
 
-def _clip_planes(resolution: tuple[int, int]) -> tuple:
-    """Signed distance functions (inside >= 0) of the near plane and the four guard-band planes."""
+def _clip_planes(resolution: tuple[int, int]) -> Float[Array, "5 4"]:
+    """Coefficients `p` of the clip planes `p . (x, y, z, w) >= 0`: near, then the guard band."""
     h, w = resolution
     gx = 1 + 2 * GUARD_PX / w  # |x/w| <= gx keeps x_w within GUARD_PX pixels of [0, W]
     gy = 1 + 2 * GUARD_PX / h
-    return (
-        lambda v: v[..., 2] + v[..., 3],
-        lambda v: stable_mul(jnp.full_like(v[..., 3], gx), v[..., 3]) - v[..., 0],
-        lambda v: stable_mul(jnp.full_like(v[..., 3], gx), v[..., 3]) + v[..., 0],
-        lambda v: stable_mul(jnp.full_like(v[..., 3], gy), v[..., 3]) - v[..., 1],
-        lambda v: stable_mul(jnp.full_like(v[..., 3], gy), v[..., 3]) + v[..., 1],
-    )
+    return jnp.array([[0, 0, 1, 1], [-1, 0, 0, gx], [1, 0, 0, gx], [0, -1, 0, gy], [0, 1, 0, gy]])
 
 
-def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], dist) -> tuple:
-    """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `dist(v) >= 0`."""
+def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: Float[Array, "4"]) -> tuple:
+    """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `plane . v >= 0`."""
     num, k, _ = verts.shape
-    d = dist(verts)
-    idx = jnp.arange(k, dtype=jnp.int32)
-    valid = idx[None, :] < count[:, None]
-    nxt = jnp.where(idx[None, :] + 1 < count[:, None], idx[None, :] + 1, 0)
-    v_next = jnp.take_along_axis(verts, nxt[..., None], axis=1)
-    d_next = jnp.take_along_axis(d, nxt, axis=1)
+    coef = jnp.broadcast_to(plane.astype(verts.dtype), verts[..., :4].shape)
+    products = stable_mul(coef, verts[..., :4])  # exact where the coefficient is 0 or +-1
+    d = ((products[..., 0] + products[..., 1]) + products[..., 2]) + products[..., 3]
+    idx = jnp.arange(k, dtype=jnp.int32)[None, :]
+    valid = idx < count[:, None]
+    wrap = (idx + 1 >= count[:, None])[..., None]  # the last vertex's successor is the first
+    v_next = jnp.where(wrap, verts[:, :1], jnp.roll(verts, -1, axis=1))
+    d_next = jnp.where(wrap[..., 0], d[:, :1], jnp.roll(d, -1, axis=1))
     inside, inside_next = d >= 0, d_next >= 0
     keep = valid & inside
     cross = valid & (inside != inside_next)
@@ -56,10 +53,10 @@ def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], dist) -
     n_emit = keep.astype(jnp.int32) + cross.astype(jnp.int32)
     start = jnp.cumsum(n_emit, axis=1) - n_emit
     rows = jnp.arange(num)[:, None]
-    out = jnp.zeros((num, k + 1, verts.shape[-1]), verts.dtype)
-    out = out.at[rows, jnp.where(keep, start, k + 1)].set(verts, mode="drop")
-    out = out.at[rows, jnp.where(cross, start + keep, k + 1)].set(crossing, mode="drop")
-    return out, jnp.sum(n_emit, axis=1)
+    out = jnp.zeros_like(verts)
+    out = out.at[rows, jnp.where(keep, start, k)].set(verts, mode="drop")
+    out = out.at[rows, jnp.where(cross, start + keep, k)].set(crossing, mode="drop")
+    return out, jnp.sum(n_emit, axis=1, dtype=jnp.int32)
 
 
 def clip_triangles(
@@ -79,10 +76,12 @@ def clip_triangles(
     """
     num = tri_clip.shape[0]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
-    verts = jnp.concatenate([tri_clip, eye], axis=-1)
+    verts = jnp.concatenate([tri_clip, eye], axis=-1)  # (F, 3, 7): position and barycentrics
+    verts = jnp.concatenate([verts, jnp.zeros((num, 8 - 3, 7), verts.dtype)], axis=1)
     count = jnp.full((num,), 3, jnp.int32)
-    for dist in _clip_planes(resolution):
-        verts, count = _clip_against(verts, count, dist)
+    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices): compiled once.
+    step = lambda carry, plane: (_clip_against(*carry, plane), None)
+    (verts, count), _ = jax.lax.scan(step, (verts, count), _clip_planes(resolution))
     j = jnp.arange(MAX_SUB)
     fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
     sub = verts[:, fan]  # (F, 6, 3, 7)

@@ -27,7 +27,7 @@ from jaxtyping import Array, ArrayLike, Float, Int, PyTree
 
 from ._checks import check_faces, check_resolution
 from ._interpolate import interpolate
-from ._rasterize import rasterize
+from ._rasterize import Fragments, rasterize
 from ._shading import Light, Material, as_lights, phong, phong_terms
 from ._texture import FILTERS, WRAPS, sample_texture
 from ._transforms import normal_matrix
@@ -249,6 +249,39 @@ def _interpolate_tree(varyings: PyTree, fragments, faces, perspective: bool) -> 
     return treedef.unflatten([p.reshape(h, w, *leaf.shape[1:]) for p, leaf in zip(parts, leaves)])
 
 
+def vertex_stage(vertex_shader, attributes: PyTree, uniforms) -> tuple[Float[Array, "V 4"], PyTree]:
+    """The vertex shader over every vertex: `(pos_clip (V, 4), varyings with (V, ...) leaves)`."""
+    _check_attributes(attributes)
+    pos_clip, varyings = jax.vmap(vertex_shader, in_axes=(0, None))(attributes, uniforms)
+    pos_clip = jnp.asarray(pos_clip)
+    if pos_clip.ndim != 2 or pos_clip.shape[1] != 4:
+        raise ValueError(f"vertex_shader must return a (4,) clip position, got shape {pos_clip.shape[1:]}")
+    for leaf in jax.tree.leaves(varyings):
+        if not jnp.issubdtype(leaf.dtype, jnp.floating):
+            raise TypeError(f"varyings returned by vertex_shader must be floating, got dtype {leaf.dtype}")
+    return pos_clip, varyings
+
+
+def fragment_stage(
+    fragment_shader, varyings: PyTree, fragments: Fragments, faces, uniforms, *, background, perspective: bool
+) -> Float[Array, "H W C"]:
+    """Interpolate `varyings`, run the fragment shader at every pixel, fill the background."""
+    resolution = fragments.triangle_id.shape
+    if jax.tree.leaves(varyings):
+        per_pixel = _interpolate_tree(varyings, fragments, faces, perspective)
+        color = jax.vmap(jax.vmap(fragment_shader, in_axes=(0, None)), in_axes=(0, None))(per_pixel, uniforms)
+    else:  # nothing varies: one fragment shader call for the whole image
+        color = jnp.asarray(fragment_shader(varyings, uniforms))
+        color = jnp.broadcast_to(color, resolution + color.shape)
+    if color.ndim != 3:
+        raise ValueError(f"fragment_shader must return a (C,) colour, got shape {color.shape[2:]}")
+    fill = jnp.zeros(color.shape[-1:], color.dtype) if background is None else jnp.asarray(background, color.dtype)
+    if fill.shape != color.shape[-1:]:
+        raise ValueError(f"background must have shape {color.shape[-1:]}, got {fill.shape}")
+    hit = fragments.triangle_id >= 0
+    return jnp.where(hit[..., None], color, jnp.broadcast_to(fill, color.shape))
+
+
 @eqx.filter_jit
 def render(
     vertex_shader: Callable[[PyTree, Any], tuple[Float[Array, "4"], PyTree]],
@@ -284,25 +317,8 @@ def render(
     """
     resolution = check_resolution(resolution)
     faces = check_faces(faces)
-    _check_attributes(attributes)
-    pos_clip, varyings = jax.vmap(vertex_shader, in_axes=(0, None))(attributes, uniforms)
-    pos_clip = jnp.asarray(pos_clip)
-    if pos_clip.ndim != 2 or pos_clip.shape[1] != 4:
-        raise ValueError(f"vertex_shader must return a (4,) clip position, got shape {pos_clip.shape[1:]}")
-    for leaf in jax.tree.leaves(varyings):
-        if not jnp.issubdtype(leaf.dtype, jnp.floating):
-            raise TypeError(f"varyings returned by vertex_shader must be floating, got dtype {leaf.dtype}")
+    pos_clip, varyings = vertex_stage(vertex_shader, attributes, uniforms)
     fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces)
-    if jax.tree.leaves(varyings):
-        per_pixel = _interpolate_tree(varyings, fragments, faces, perspective)
-        color = jax.vmap(jax.vmap(fragment_shader, in_axes=(0, None)), in_axes=(0, None))(per_pixel, uniforms)
-    else:  # nothing varies: one fragment shader call for the whole image
-        color = jnp.asarray(fragment_shader(varyings, uniforms))
-        color = jnp.broadcast_to(color, resolution + color.shape)
-    if color.ndim != 3:
-        raise ValueError(f"fragment_shader must return a (C,) colour, got shape {color.shape[2:]}")
-    fill = jnp.zeros(color.shape[-1:], color.dtype) if background is None else jnp.asarray(background, color.dtype)
-    if fill.shape != color.shape[-1:]:
-        raise ValueError(f"background must have shape {color.shape[-1:]}, got {fill.shape}")
-    hit = fragments.triangle_id >= 0
-    return jnp.where(hit[..., None], color, jnp.broadcast_to(fill, color.shape))
+    return fragment_stage(
+        fragment_shader, varyings, fragments, faces, uniforms, background=background, perspective=perspective
+    )

@@ -19,10 +19,11 @@ The functions here shade one point; `jax.vmap` them over points.
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._safe import safe_normalize, tiny
+from ._safe import tiny
 
 
 def _optional_array(x):
@@ -124,11 +125,25 @@ def clamped_pow(x: Float[ArrayLike, "*S"], e: Float[ArrayLike, "*S"]) -> Float[A
     return jnp.where(ok, power, jnp.where(e == 0, 1, 0).astype(power.dtype))
 
 
+# Shading runs once per pixel under vmap, so its 3-vectors become (pixels, 3) arrays. XLA on CPU
+# reduces over such a size-3 axis several times slower than it adds three products, so dot
+# products and normalisation are written out by component here.
+def _dot(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, ""]:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
+    """`safe_normalize` for one 3-vector: `v / |v|`, and 0 with zero gradient for a (near) zero `v`."""
+    n2 = _dot(v, v)
+    ok = n2 > tiny(v.dtype)
+    return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, n2, 1)), 0)
+
+
 def _to_light(light: Light, position: Float[Array, "3"]) -> Float[Array, "3"]:
     """`u_L`: unit vector from `position` to the light (0 for a light on the point)."""
     if isinstance(light, PointLight):
-        return safe_normalize(light.position - position)
-    return safe_normalize(-light.direction)
+        return _unit(light.position - position)
+    return _unit(-light.direction)
 
 
 def phong_terms(
@@ -148,20 +163,20 @@ def phong_terms(
     lights = as_lights(lights)
     position, normal, eye = jnp.asarray(position), jnp.asarray(normal), jnp.asarray(eye)
     _check(position, normal, eye, lights, material)
-    n = safe_normalize(normal)
-    to_eye = safe_normalize(eye - position)  # s
+    n = _unit(normal)
+    to_eye = _unit(eye - position)  # s
     diffuse = jnp.broadcast_to(material.ambient, (3,))
     specular = None if material.specular is None else jnp.zeros((3,), diffuse.dtype)
     for light in lights:
         radiance = light.intensity * light.color
         u = _to_light(light, position)
-        n_dot_u = jnp.dot(n, u)
+        n_dot_u = _dot(n, u)
         diffuse = diffuse + radiance * (material.diffuse * jnp.clip(n_dot_u, 0, 1))
         if specular is not None:
             if blinn:
-                cosine = jnp.dot(n, safe_normalize(u + to_eye))
+                cosine = _dot(n, _unit(u + to_eye))
             else:
-                cosine = jnp.dot(to_eye, 2 * n_dot_u * n - u)  # <s, t>, t = u_L reflected about n
+                cosine = _dot(to_eye, 2 * n_dot_u * n - u)  # <s, t>, t = u_L reflected about n
             highlight = clamped_pow(jnp.clip(cosine, 0, 1), material.shininess)
             specular = specular + radiance * (material.specular * highlight)
     return diffuse, specular
