@@ -5,8 +5,17 @@ import importlib.metadata
 from ._interpolate import interpolate as interpolate
 from ._mesh import Mesh as Mesh, load_mesh as load_mesh, vertex_normals as vertex_normals
 from ._rasterize import Fragments as Fragments, rasterize as rasterize
+from ._render import Uniforms as Uniforms, phong_shaders as phong_shaders, render as render
 from ._safe import safe_div as safe_div, safe_normalize as safe_normalize, stable_mul as stable_mul
 from ._segments import draw_segments as draw_segments, wireframe as wireframe
+from ._shading import (
+    DirectionalLight as DirectionalLight,
+    Material as Material,
+    PointLight as PointLight,
+    clamped_pow as clamped_pow,
+    phong as phong,
+)
+from ._texture import sample_texture as sample_texture
 from ._transforms import (
     look_at as look_at,
     normal_matrix as normal_matrix,

@@ -28,12 +28,17 @@ def _clip_planes(resolution: tuple[int, int]) -> Float[Array, "5 4"]:
     return jnp.array([[0, 0, 1, 1], [-1, 0, 0, gx], [1, 0, 0, gx], [0, -1, 0, gy], [0, 1, 0, gy]])
 
 
+def _distance(verts: Float[Array, "*S 7"], plane: Float[Array, "4"]) -> Float[Array, "*S"]:
+    """Signed distance `plane . (x, y, z, w)` of each vertex, the same bits in every program."""
+    coef = jnp.broadcast_to(plane.astype(verts.dtype), verts[..., :4].shape)
+    products = stable_mul(coef, verts[..., :4])  # exact where the coefficient is 0 or +-1
+    return ((products[..., 0] + products[..., 1]) + products[..., 2]) + products[..., 3]
+
+
 def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: Float[Array, "4"]) -> tuple:
     """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `plane . v >= 0`."""
     num, k, _ = verts.shape
-    coef = jnp.broadcast_to(plane.astype(verts.dtype), verts[..., :4].shape)
-    products = stable_mul(coef, verts[..., :4])  # exact where the coefficient is 0 or +-1
-    d = ((products[..., 0] + products[..., 1]) + products[..., 2]) + products[..., 3]
+    d = _distance(verts, plane)
     idx = jnp.arange(k, dtype=jnp.int32)[None, :]
     valid = idx < count[:, None]
     wrap = (idx + 1 >= count[:, None])[..., None]  # the last vertex's successor is the first
@@ -76,15 +81,24 @@ def clip_triangles(
     """
     num = tri_clip.shape[0]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
-    verts = jnp.concatenate([tri_clip, eye], axis=-1)  # (F, 3, 7): position and barycentrics
-    verts = jnp.concatenate([verts, jnp.zeros((num, 8 - 3, 7), verts.dtype)], axis=1)
-    count = jnp.full((num,), 3, jnp.int32)
-    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices): compiled once.
-    step = lambda carry, plane: (_clip_against(*carry, plane), None)
-    (verts, count), _ = jax.lax.scan(step, (verts, count), _clip_planes(resolution))
+    tri = jnp.concatenate([tri_clip, eye], axis=-1)  # (F, 3, 7): position and barycentrics
+    planes = _clip_planes(resolution)
     j = jnp.arange(MAX_SUB)
-    fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
-    sub = verts[:, fan]  # (F, 6, 3, 7)
-    valid = j[None, :] + 2 < count[:, None]
+
+    def clip_all():
+        verts = jnp.concatenate([tri, jnp.zeros((num, 8 - 3, 7), tri.dtype)], axis=1)
+        count = jnp.full((num,), 3, jnp.int32)
+        # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
+        step = lambda carry, plane: (_clip_against(*carry, plane), None)
+        (verts, count), _ = jax.lax.scan(step, (verts, count), planes)
+        fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
+        return verts[:, fan], j[None, :] + 2 < count[:, None]
+
+    def clip_none():  # what clip_all gives, bit for bit, when no vertex is outside any plane
+        sub = jnp.concatenate([tri[:, None], jnp.zeros((num, MAX_SUB - 1, 3, 7), tri.dtype)], axis=1)
+        return sub, jnp.broadcast_to(j[None, :] == 0, (num, MAX_SUB))
+
+    outside = jnp.any(jax.vmap(lambda p: _distance(tri, p) < 0)(planes))
+    sub, valid = jax.lax.cond(outside, clip_all, clip_none)
     return sub[..., :4], sub[..., 4:], valid
 

@@ -35,5 +35,7 @@ def interpolate(
     hit = tid >= 0
     corner_values = attributes[faces[jnp.where(hit, tid, 0)]]  # (H, W, 3, C)
     bary = fragments.bary if perspective else fragments.bary_screen
-    out = jnp.einsum("hwv,hwvc->hwc", bary.astype(attributes.dtype), corner_values)
+    b = bary.astype(attributes.dtype)
+    # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
+    out = b[..., 0:1] * corner_values[..., 0, :] + b[..., 1:2] * corner_values[..., 1, :] + b[..., 2:3] * corner_values[..., 2, :]
     return jnp.where(hit[..., None], out, 0)

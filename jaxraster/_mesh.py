@@ -15,7 +15,8 @@ class Mesh(eqx.Module):
     """A triangle mesh.
 
     - `positions`: `(V, 3)` float.
-    - `faces`: `(F, 3)` int32, counter-clockwise seen from outside.
+    - `faces`: `(F, 3)` int32 vertex indices (the built-in assets wind them counter-clockwise seen
+      from outside).
     - `normals`: `(V, 3)` unit vertex normals (zero where undefined, never NaN).
     - `uvs`: `(V, 2)` float texture coordinates (`v = 0` at the bottom of the texture, as OpenGL and
       `sample_texture`), or `None`.

@@ -98,14 +98,15 @@ def _fragments(
         + yn[..., None] * (x[..., k] * ww[..., j] - x[..., j] * ww[..., k])
         + (x[..., j] * y[..., k] - x[..., k] * y[..., j])
     )
-    bary = safe_div(lam, jnp.sum(lam, axis=-1, keepdims=True))
+    bary = safe_div(lam, lam[..., 0:1] + lam[..., 1:2] + lam[..., 2:3])
     # Screen-affine barycentrics inside the sub-triangle, mapped back to the original triangle.
     win = sub.window[s]  # (H, W, 3, 3)
     ex = win[..., 0] - xc[..., None]
     ey = win[..., 1] - yc[..., None]
     sub_area = ex[..., j] * ey[..., k] - ex[..., k] * ey[..., j]
-    screen = safe_div(sub_area, jnp.sum(sub_area, axis=-1, keepdims=True))
-    bary_screen = jnp.einsum("hwv,hwvt->hwt", screen, sub.bary[s])
+    screen = safe_div(sub_area, sub_area[..., 0:1] + sub_area[..., 1:2] + sub_area[..., 2:3])
+    vb = sub.bary[s]  # (H, W, 3 vertices, 3 barycentrics); sums written out (fast on CPU, see interpolate)
+    bary_screen = screen[..., 0:1] * vb[..., 0, :] + screen[..., 1:2] * vb[..., 1, :] + screen[..., 2:3] * vb[..., 2, :]
     depth = plane_depth(planes[s], xc, yc)
     return Fragments(
         triangle_id=jnp.where(hit, s // MAX_SUB, -1),

@@ -77,6 +77,11 @@ def _product(factors: list[Array | None]) -> Array | None:
     return out
 
 
+def _present(**values) -> dict:
+    """The keyword arguments that are not None."""
+    return {name: value for name, value in values.items() if value is not None}
+
+
 def camera_position(view: Float[ArrayLike, "4 4"]) -> Float[Array, "3"]:
     """World-space camera position of the view matrix `view`: `inverse(view) @ (0, 0, 0, 1)`."""
     view = jnp.asarray(view)
@@ -103,34 +108,24 @@ class PhongVertexShader(eqx.Module):
     def __call__(self, attributes: Mapping[str, Array], uniforms: Uniforms) -> tuple[Float[Array, "4"], dict]:
         textured = _check_inputs(attributes, uniforms, lit=self.shading != "unlit")
         position = attributes["position"]
-        color = attributes.get("color")
-        color = None if color is None else _rgb(color)
+        color = None if attributes.get("color") is None else _rgb(attributes["color"])
         clip = uniforms.projection @ uniforms.view @ uniforms.model
         pos_clip = clip[:, :3] @ position + clip[:, 3]
-        varyings = {}
-        if textured:
-            varyings["uv"] = attributes["uv"]
+        uv = attributes["uv"] if textured else None
         if self.shading == "unlit":
-            if color is not None:
-                varyings["color"] = color
-            return pos_clip, varyings
+            return pos_clip, _present(uv=uv, color=color)
         world = uniforms.model[:3, :3] @ position + uniforms.model[:3, 3]
         normal = normal_matrix(uniforms.model) @ attributes["normal"]
         if self.shading == "fragment":
-            varyings.update(position=world, normal=normal)
-            if color is not None:
-                varyings["color"] = color
-            return pos_clip, varyings
+            return pos_clip, _present(position=world, normal=normal, uv=uv, color=color)
+        # Gouraud: light the vertex. With a texture, pass on the two factors the texel multiplies and adds to.
         eye = camera_position(uniforms.view)
         if not textured:
-            varyings["color"] = phong(world, normal, eye, uniforms.lights, uniforms.material, color, blinn=self.blinn)
-            return pos_clip, varyings
+            return pos_clip, {"color": phong(world, normal, eye, uniforms.lights, uniforms.material, color=color,
+                                             blinn=self.blinn)}
         diffuse, specular = phong_terms(world, normal, eye, uniforms.lights, uniforms.material, blinn=self.blinn)
         base = _product([color, uniforms.material.color])
-        varyings["diffuse"] = diffuse if base is None else diffuse * base
-        if specular is not None:
-            varyings["specular"] = specular
-        return pos_clip, varyings
+        return pos_clip, _present(uv=uv, diffuse=diffuse if base is None else diffuse * base, specular=specular)
 
 
 class PhongFragmentShader(eqx.Module):
@@ -165,7 +160,8 @@ class PhongFragmentShader(eqx.Module):
             return jnp.ones((3,), uniforms.model.dtype) if color is None else color
         eye = camera_position(uniforms.view)
         return phong(
-            varyings["position"], varyings["normal"], eye, uniforms.lights, uniforms.material, color, blinn=self.blinn
+            varyings["position"], varyings["normal"], eye, uniforms.lights, uniforms.material, color=color,
+            blinn=self.blinn,
         )
 
 

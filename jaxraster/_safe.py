@@ -21,7 +21,7 @@ def safe_div(num: ArrayLike, den: ArrayLike) -> Array:
 def safe_normalize(v: Float[ArrayLike, "... D"]) -> Float[Array, "... D"]:
     """`v / |v|` along the last axis; a zero (or subnormal-length) vector maps to 0 with zero gradient."""
     v = jnp.asarray(v)
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    n2 = sum(v[..., i : i + 1] * v[..., i : i + 1] for i in range(v.shape[-1]))  # written out: fast on CPU
     ok = n2 > tiny(v.dtype)
     return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), 0)
 

@@ -188,8 +188,8 @@ def phong(
     eye: Float[ArrayLike, "3"],
     lights: Light | Sequence[Light],
     material: Material,
-    color: Float[ArrayLike, "3"] | None = None,
     *,
+    color: Float[ArrayLike, "3"] | None = None,
     blinn: bool = False,
 ) -> Float[Array, "3"]:
     """Phong (or Blinn-Phong) colour of one surface point lit in world space (module docstring).
@@ -203,7 +203,7 @@ def phong(
     - `lights`: a `PointLight` or `DirectionalLight`, or a sequence of them (possibly empty).
     - `material`: the `Material`; a `specular` of `None` computes no specular term.
     - `color`: `(3,)` RGB surface colour (a vertex colour or texture sample), `None` for white;
-      multiplied by `material.color` when that is given.
+      multiplied by `material.color` when that is given. Keyword only.
     - `blinn`: use the Blinn-Phong half vector instead of the reflected light direction. Keyword only.
 
     **Returns:** `(3,)` RGB colour, not clamped. Finite, with finite gradients in every input, also

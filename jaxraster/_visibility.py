@@ -4,12 +4,11 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
 
 - `resolve_all_pairs`, the reference: every pixel against every live sub-triangle, in chunks.
   Cost O(pixels x triangles).
-- `resolve_stream`, the default: each live sub-triangle's pixel bounding box is enumerated as a
-  stream of candidate fragments, cut into fixed-size blocks; a block is tested and merged into the
-  depth and id buffers by scatter-min. Cost O(pixels + triangles + bounding-box pixels), memory
-  O(pixels + triangles + block). The stream has no capacity to overflow: a `while_loop` runs as many
-  blocks as the frame needs. Sub-triangles whose bounding box is small enough that every edge
-  function fits in int32 take plain integer products; the others take the exact limb products.
+- `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into 4 x 4 pixel
+  jobs, enumerated as a stream and processed a fixed-size block at a time; a block is tested and
+  merged into the depth and id buffers by scatter-min. Cost O(pixels + triangles + bounding-box
+  pixels), memory O(pixels + triangles + block). The stream has no capacity to overflow: a
+  `while_loop` runs as many blocks as the frame needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, sub-triangle index) over the fragments
 covering its centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower
@@ -34,6 +33,7 @@ from ._coverage import (
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = 2**16  # candidate fragments per block of the stream resolver
+_TILE = 4  # job size of the stream resolver, in pixels per side
 _NONE = jnp.iinfo(jnp.int32).max
 
 
@@ -91,80 +91,91 @@ def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution):
     return c0, r0, jnp.maximum(c1 - c0 + 1, 0), jnp.maximum(r1 - r0 + 1, 0)
 
 
-def _small_enough(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> Bool[Array, " S"]:
-    """Whether every edge function inside the vertex bounding box fits in int32: |E| <= 2 bw bh."""
-    bw = (jnp.max(x, axis=1) - jnp.min(x, axis=1)).astype(jnp.float32)
-    bh = (jnp.max(y, axis=1) - jnp.min(y, axis=1)).astype(jnp.float32)
-    return bw * bh < 2.0**29
+def _merge(zbuf, idbuf, pixel, z, s):
+    """Merge candidate fragments (flat `pixel`, depth `z`, sub-triangle `s`; `z = inf` for none)
+    into the buffers: lexicographic minimum of (depth, index) per pixel, whatever the visiting order."""
+    oob = zbuf.shape[0]
+    pixel = jnp.where(z < 1, pixel, oob)  # only strictly nearer than the cleared buffer counts
+    before = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
+    zbuf = zbuf.at[pixel].min(z, mode="drop")
+    after = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
+    # A pixel whose depth improved forgets its old id; then the fragments at the new minimum depth
+    # (including ties with the fragment stored before) keep the lowest index.
+    idbuf = idbuf.at[jnp.where(after < before, pixel, oob)].set(_NONE, mode="drop")
+    idbuf = idbuf.at[jnp.where(z == after, pixel, oob)].min(s, mode="drop")
+    return zbuf, idbuf
 
 
-def _covered(e: Edges, px: Int[Array, " B"], py: Int[Array, " B"], exact: bool) -> Bool[Array, " B"]:
-    """Coverage of pixel centres `(px, py)` (1/256 px units) by the per-candidate edges `e` `(B, 3)`."""
-    inside = jnp.ones(px.shape, bool)
-    for k in range(3):
-        rows_dy, cols_dx = py - e.ya[:, k], px - e.xa[:, k]
-        if exact:
-            row, col = mul_exact(e.dx[:, k], rows_dy), mul_exact(e.dy[:, k], cols_dx)
-            inside &= inside_edge(row, col, e.owns[:, k])
-        else:
-            edge = e.dx[:, k] * rows_dy - e.dy[:, k] * cols_dx
-            inside &= (edge > 0) | ((edge == 0) & e.owns[:, k])
-    return inside
+def _tile_class(state, members, tile: int, edges: Edges, planes, resolution):
+    """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
-
-def _stream_class(state, members, x, y, edges, planes, resolution, exact: bool):
-    """Merge the fragments of the sub-triangles in `members` into `state = (zbuf, idbuf)`."""
+    Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
+    `_BLOCK // tile^2` jobs per loop iteration. Within a job the edge functions and the depth plane are
+    separable, `E(c, r) = dx (p_y(r) - y_a) - dy (p_x(c) - x_a)`: the exact products are formed per
+    row and per column, and each candidate costs three exact comparisons and two additions.
+    """
     h, w = resolution
     num = members.shape[0]
-    c0, r0, cols, rows = _pixel_boxes(x, y, resolution)
-    idx, _ = compact(members)
-    count = jnp.where(members[idx], cols[idx] * rows[idx], 0)  # padding entries have count 0
+    c0, r0, cols, rows = _pixel_boxes(edges.xa, edges.ya, resolution)
+    tiles_x, tiles_y = -(-cols // tile), -(-rows // tile)
+    idx, n_members = compact(members)
+    padding = jnp.arange(num) >= n_members
+    count = jnp.where(padding, 0, tiles_x[idx] * tiles_y[idx])  # jobs per member
     ends = jnp.cumsum(count)
     starts = ends - count
-    # int32 candidate offsets: refuse (rather than wrap around) beyond 2^31 candidates per frame.
-    too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * _BLOCK
-    total = eqx.error_if(ends[-1], too_many, "more than 2^31 candidate fragments in one frame: render in tiles")
-    block = jnp.arange(_BLOCK, dtype=jnp.int32)
-    slots = jnp.arange(num, dtype=jnp.int32)
+    total = ends[-1]
+    jobs = max(1, _BLOCK // tile**2)
+    slot = jnp.arange(jobs, dtype=jnp.int32)
+    step = jnp.arange(tile, dtype=jnp.int32)[None, :]
 
     def body(carry):
         first, zbuf, idbuf = carry
-        # Which compacted triangle each candidate of the block belongs to: mark the starts that fall
-        # in the block, take the running maximum; slot 0 gets the triangle open at `first`.
-        opens = (starts > first) & (starts < first + _BLOCK) & (count > 0)
-        mark = jnp.zeros(_BLOCK, jnp.int32).at[jnp.where(opens, starts - first, _BLOCK)].set(slots, mode="drop")
+        # The member each job belongs to: mark the members that start inside the block, take the
+        # running maximum; slot 0 gets the member open at `first`.
+        opens = (starts > first) & (starts < first + jobs) & (count > 0)
+        mark = jnp.zeros(jobs, jnp.int32).at[jnp.where(opens, starts - first, jobs)].set(
+            jnp.arange(num, dtype=jnp.int32), mode="drop"
+        )
         mark = mark.at[0].set(jnp.searchsorted(ends, first, side="right").astype(jnp.int32))
         t = jnp.minimum(jax.lax.cummax(mark), num - 1)
         s = idx[t]
-        local = first + block - starts[t]
-        valid = first + block < total
-        col = c0[s] + local % jnp.maximum(cols[s], 1)
-        row = r0[s] + local // jnp.maximum(cols[s], 1)
+        q = first + slot - starts[t]  # job number within its triangle
+        nx = jnp.maximum(tiles_x[s], 1)
+        col = (c0[s] + tile * (q % nx))[:, None] + step  # (jobs, tile)
+        row = (r0[s] + tile * (q // nx))[:, None] + step
+        ok_col = (col < (c0[s] + cols[s])[:, None]) & (first + slot < total)[:, None]
+        ok_row = row < (r0[s] + rows[s])[:, None]
         e = jax.tree.map(lambda a: a[s], edges)
         px, py = SUBPIXEL * col + SUBPIXEL // 2, SUBPIXEL * row + SUBPIXEL // 2
-        hit = valid & _covered(e, px, py, exact)
-        z = plane_depth(planes[s], col.astype(planes.dtype) + 0.5, row.astype(planes.dtype) + 0.5)
-        hit &= z < 1  # the cleared buffer: only strictly nearer fragments count
-        z = jnp.where(hit, z, jnp.inf)
-        pixel = jnp.where(hit, row * w + col, h * w)
-        before = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
-        zbuf = zbuf.at[pixel].min(z, mode="drop")
-        after = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
-        # A pixel whose depth improved forgets its old id; then the block's fragments at the new
-        # minimum depth (including ties with the stored fragment) take the lowest index.
-        idbuf = idbuf.at[jnp.where(after < before, pixel, h * w)].set(_NONE, mode="drop")
-        idbuf = idbuf.at[jnp.where(z == after, pixel, h * w)].min(s, mode="drop")
-        return first + _BLOCK, zbuf, idbuf
+        inside = ok_row[:, :, None] & ok_col[:, None, :]
+        for k in range(3):
+            r_term = mul_exact(e.dx[:, k, None], py - e.ya[:, k, None])
+            c_term = mul_exact(e.dy[:, k, None], px - e.xa[:, k, None])
+            inside &= inside_edge(
+                (r_term[0][:, :, None], r_term[1][:, :, None]),
+                (c_term[0][:, None, :], c_term[1][:, None, :]),
+                e.owns[:, k, None, None],
+            )
+        plane = planes[s]
+        z = plane_depth(
+            plane[:, None, None, :], col.astype(plane.dtype)[:, None, :] + 0.5, row.astype(plane.dtype)[:, :, None] + 0.5
+        )
+        z = jnp.where(inside, z, jnp.inf).reshape(-1)
+        pixel = (row[:, :, None] * w + col[:, None, :]).reshape(-1)
+        sub = jnp.broadcast_to(s[:, None, None], inside.shape).reshape(-1)
+        return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
 
 
 def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution):
-    """Stream resolver: `(H, W)` int32 winning sub-triangle per pixel, `-1` where none."""
+    """Stream resolver: `(H, W)` int32 winning sub-triangle per pixel, `-1` where none.
+
+    Every live sub-triangle's pixel bounding box is cut into `_TILE x _TILE` jobs. (Several job sizes,
+    each in a loop of its own, waste fewer candidates but measured slower here and compile far
+    longer: one loop per size.)
+    """
     h, w = resolution
-    x, y = edges.xa, edges.ya  # the snapped vertices (in edge order)
-    small = _small_enough(x, y)
     state = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
-    state = _stream_class(state, live & small, x, y, edges, planes, resolution, exact=False)
-    zbuf, idbuf = _stream_class(state, live & ~small, x, y, edges, planes, resolution, exact=True)
+    _, idbuf = _tile_class(state, live, _TILE, edges, planes, resolution)
     return jnp.where(idbuf == _NONE, -1, idbuf).reshape(h, w)

@@ -4,6 +4,9 @@ specialisation to the scene, tracing, gradients, bad input, and the figure scrip
 Every render program compiles `rasterize` (seconds), so the tests share a few scenes of fixed shapes.
 """
 
+import importlib.util
+import inspect
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -64,9 +67,11 @@ def _fragments(uniforms):
     return jr.rasterize(pos_clip, MESH.faces, resolution=RES)
 
 
-def _phong_at(positions, normals, uniforms, colors=None):
+def _phong_at(positions, normals, uniforms, colors):
     eye = jnp.asarray(np.linalg.inv(np.asarray(uniforms.view, np.float64))[:3, 3], jnp.float32)
-    return jax.vmap(lambda p, n, c: phong(p, n, eye, uniforms.lights, uniforms.material, c))(positions, normals, colors)
+    return jax.vmap(lambda p, n, c: phong(p, n, eye, uniforms.lights, uniforms.material, color=c))(
+        positions, normals, colors
+    )
 
 
 def _untextured(uniforms):
@@ -109,6 +114,22 @@ def test_textured_phong_samples_the_interpolated_uvs():
     want = _phong_at(positions, normals, uniforms, texels).reshape(image.shape)
     hit = np.asarray(frags.triangle_id) >= 0
     np.testing.assert_allclose(np.asarray(image)[hit], np.asarray(want)[hit], atol=2e-5)
+
+
+def test_textured_gouraud_lights_vertices_and_textures_fragments():
+    """Shaders alone (no rasterize): with a texture, Gouraud passes Phong's two factors; a fragment
+    with a vertex's own varyings gets exactly that vertex's Phong colour with the texel as colour.
+    RGBA vertex colours: the alpha channel is ignored."""
+    uniforms = _scene()
+    vs, fs = phong_shaders(shading="vertex")
+    rgba = jnp.asarray(np.random.default_rng(1).uniform(size=(MESH.positions.shape[0], 4)), jnp.float32)
+    pos_clip, varyings = vertex_stage(vs, _attributes(uv=MESH.uvs, color=rgba), uniforms)
+    np.testing.assert_allclose(pos_clip, jr.to_clip(MESH.positions, uniforms.model, uniforms.view,
+                                                    uniforms.projection), rtol=1e-5, atol=1e-5)
+    colors = jax.vmap(fs, in_axes=(0, None))(varyings, uniforms)
+    positions, normals = _world(uniforms)
+    texels = sample_texture(MESH.texture, MESH.uvs)
+    np.testing.assert_allclose(colors, _phong_at(positions, normals, uniforms, rgba[:, :3] * texels), atol=2e-5)
 
 
 @pytest.mark.parametrize("shading", ["vertex", "fragment"])
@@ -323,9 +344,35 @@ def test_bad_shader_settings(make, match):
         make()
 
 
+def test_options_are_keyword_only():
+    """dm_pix's rule, for the functions of the shading modules: arguments with defaults are keyword only."""
+    from jaxraster import _assets, _mesh, _shading, _texture
+
+    functions = [render, phong_shaders, phong, _shading.phong_terms, _texture.sample_texture, _mesh.load_mesh,
+                 _assets.creature, _assets.textured_plane, _assets.cube, _assets.sphere]
+    for fn in functions:
+        params = inspect.signature(fn).parameters.values()
+        defaults = [p for p in params if p.default is not inspect.Parameter.empty]
+        assert all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in defaults), fn.__name__
+
+
+def test_benchmark_levels_add_work_in_order():
+    """bench_shading's four scenes: each interpolates more than the one before (no compilation here)."""
+    spec = importlib.util.spec_from_file_location("bench_shading", EXPERIMENTS / "bench_shading.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    uniforms = _scene()
+    varyings = [_varyings(shading, attributes, u)
+                for _, shading, attributes, u in bench.levels(MESH, uniforms.view, uniforms.projection)]
+    assert [sorted(v) for v in varyings] == [[], ["color"], ["normal", "position"], ["normal", "position", "uv"]]
+
+
 def test_seed_figures_script_writes_every_figure(tmp_path):
+    # The script compiles a handful of render programs and draws tiny frames: unoptimised XLA code
+    # halves its time here.
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0")}
     subprocess.run([sys.executable, str(EXPERIMENTS / "seed_figures.py"), "--out", str(tmp_path), "--size", "32"],
-                   check=True, capture_output=True)
+                   check=True, capture_output=True, env=env)
     names = ["fig02", "fig03", "fig04", "fig06", "fig07", "fig09", "fig10", "fig11", "fig12", "fig14", "fig15",
              "fig16", "fig17", "fig18", "fig19", "perspective_vs_affine"]
     for name in names:

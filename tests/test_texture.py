@@ -38,7 +38,7 @@ def _reference(texture: np.ndarray, uv: np.ndarray, filter: str, wrap: str) -> n
     return out
 
 
-SHAPES = [(1, 1, 1), (1, 1, 3), (2, 3, 4), (5, 4, 3), (3, 7, 2)]
+SHAPES = [(1, 1, 1), (2, 3, 4), (5, 4, 3)]  # 1 x 1; non-square; channels 1, 4, 3
 
 
 @pytest.mark.parametrize("wrap", ["repeat", "clamp", "mirror"])

@@ -1,0 +1,190 @@
+"""Q: how fast is rasterize + interpolate + diffuse shading, and its VJP, against peers?
+
+Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half the image under a
+perspective camera, and a full-screen triangle pair, at 256^2, 512^2 and 1024^2. Per configuration:
+compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vertex colours and the
+light position), peak resident memory (each configuration runs in its own process). Peers, when
+installed, renders the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
+per-vertex colours, depth test and readback). Writes results.json and results.md.
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SUBDIVISIONS = [2, 3, 4, 5, 6]
+RESOLUTIONS = [256, 512, 1024]
+
+
+def scene(kind: str):
+    """World positions (V, 3) float32, faces (F, 3) int32, colours (V, 3), view-projection (4, 4)."""
+    import trimesh
+
+    if kind == "quad":
+        pos = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
+        faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+        vp = np.eye(4, dtype=np.float32)  # the quad is the whole screen in NDC
+    else:
+        mesh = trimesh.creation.icosphere(subdivisions=int(kind[3:]))
+        pos, faces = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
+        f = 1 / np.tan(0.4)
+        near, far = 0.1, 10.0
+        proj = np.array([[f, 0, 0, 0], [0, f, 0, 0], [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)],
+                         [0, 0, -1, 0]], np.float32)
+        view = np.eye(4, dtype=np.float32)
+        view[2, 3] = -3.2  # sphere of radius 1 at distance 3.2: about half the image
+        vp = proj @ view
+    colors = np.random.default_rng(0).uniform(0.2, 1.0, size=pos.shape).astype(np.float32)
+    return pos, faces, colors, vp
+
+
+def run_one(kind: str, size: int, repeats: int) -> dict:
+    """Time jaxraster on one configuration (called in a fresh process)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxraster as jr
+
+    pos, faces, colors, vp = scene(kind)
+    faces = jnp.asarray(faces)
+    resolution = (size, size)
+    normals = jr.safe_normalize(jnp.asarray(pos))
+
+    def shade(positions, colors, light):
+        pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
+        frags = jr.rasterize(pos_clip, faces, resolution=resolution)
+        attrs = jr.interpolate(jnp.concatenate([normals, positions, colors], 1), frags, faces)
+        to_light = jr.safe_normalize(light - attrs[..., 3:6])
+        diffuse = jnp.clip(jnp.sum(jr.safe_normalize(attrs[..., :3]) * to_light, -1, keepdims=True), 0, 1)
+        return attrs[..., 6:] * (0.1 + 0.9 * diffuse)
+
+    target = jnp.zeros((size, size, 3))
+    forward = jax.jit(shade)
+    loss = lambda c, light: jnp.mean((shade(jnp.asarray(pos), c, light) - target) ** 2)
+    vjp = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    args = (jnp.asarray(pos), jnp.asarray(colors), jnp.array([2.0, 3.0, 4.0]))
+
+    def median_ms(fn, *a):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            times.append(time.perf_counter() - t0)
+        return 1e3 * float(np.median(times))
+
+    t0 = time.perf_counter()
+    image = jax.block_until_ready(forward(*args))
+    compile_s = time.perf_counter() - t0
+    fwd = median_ms(forward, *args)
+    t0 = time.perf_counter()
+    jax.block_until_ready(vjp(*args[1:]))
+    vjp_compile_s = time.perf_counter() - t0
+    bwd = median_ms(vjp, *args[1:])
+    frags = jax.jit(lambda p: jr.rasterize(p, faces, resolution=resolution))(
+        jnp.concatenate([args[0], jnp.ones_like(args[0][:, :1])], 1) @ jnp.asarray(vp).T)
+    return {
+        "kind": kind, "size": size, "faces": int(faces.shape[0]), "compile_s": compile_s,
+        "forward_ms": fwd, "vjp_compile_s": vjp_compile_s, "vjp_ms": bwd,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "coverage": float((np.asarray(frags.triangle_id) >= 0).mean()),
+        "checksum": float(np.asarray(image).sum()),
+    }
+
+
+def run_llvmpipe(kind: str, size: int, repeats: int):
+    """The same frame (per-vertex colours, depth test, readback) on Mesa's llvmpipe, or None."""
+    try:
+        import moderngl
+    except ImportError:
+        return None
+    pos, faces, colors, vp = scene(kind)
+    try:
+        ctx = moderngl.create_standalone_context(backend="egl")
+    except Exception as err:  # no EGL / llvmpipe on this machine
+        print(f"  llvmpipe unavailable: {err}", file=sys.stderr)
+        return None
+    prog = ctx.program(
+        vertex_shader="#version 330\nuniform mat4 vp; in vec3 p; in vec3 c; out vec3 v_c;"
+        "void main(){ gl_Position = vp * vec4(p, 1.0); v_c = c; }",
+        fragment_shader="#version 330\nin vec3 v_c; out vec4 f; void main(){ f = vec4(v_c, 1.0); }",
+    )
+    prog["vp"].write(vp.T.astype("f4").tobytes())
+    vbo = ctx.buffer(np.concatenate([pos, colors], 1).astype("f4").tobytes())
+    ibo = ctx.buffer(faces.astype("i4").tobytes())
+    vao = ctx.vertex_array(prog, [(vbo, "3f 3f", "p", "c")], ibo)
+    fbo = ctx.framebuffer(ctx.renderbuffer((size, size)), ctx.depth_renderbuffer((size, size)))
+    fbo.use()
+    ctx.enable(moderngl.DEPTH_TEST)
+
+    def frame():
+        fbo.clear(0, 0, 0, 1, depth=1.0)
+        vao.render()
+        return fbo.read(components=3)
+
+    frame()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        frame()
+        times.append(time.perf_counter() - t0)
+    renderer = ctx.info["GL_RENDERER"]
+    ctx.release()
+    return {"forward_ms": 1e3 * float(np.median(times)), "renderer": renderer}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("out/bench_raster"))
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--sizes", type=int, nargs="*", default=RESOLUTIONS)
+    parser.add_argument("--kinds", nargs="*", default=[f"ico{s}" for s in SUBDIVISIONS] + ["quad"])
+    parser.add_argument("--one", nargs=2, metavar=("KIND", "SIZE"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats)))
+        return
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for size in args.sizes:
+        for kind in args.kinds:
+            cmd = [sys.executable, __file__, "--one", kind, str(size), "--repeats", str(args.repeats)]
+            row = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+            row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats)
+            rows.append(row)
+            print(f"{kind:6s} {size:5d}^2 F={row['faces']:6d}  compile {row['compile_s']:.2f}s  "
+                  f"fwd {row['forward_ms']:8.2f} ms  vjp {row['vjp_ms']:8.2f} ms  peak {row['peak_rss_mib']:.0f} MiB  "
+                  f"llvmpipe {_ms(row['llvmpipe'])}", flush=True)
+    machine = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
+    (args.out / "results.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+    (args.out / "results.md").write_text(markdown(rows, machine))
+    print(markdown(rows, machine))
+
+
+def _ms(peer):
+    return "-" if not peer else f"{peer['forward_ms']:.2f} ms"
+
+
+def markdown(rows, machine) -> str:
+    head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | llvmpipe ms (ratio) |\n"
+            "|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in rows:
+        p = r["llvmpipe"]
+        peer = "-" if not p else f"{p['forward_ms']:.2f} ({p['forward_ms'] / r['forward_ms']:.2g}x)"
+        lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
+                     f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {peer} |")
+    note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. Ratio = peer time / jaxraster time "
+            "(above 1: jaxraster is faster).\n")
+    return head + "\n".join(lines) + note
+
+
+if __name__ == "__main__":
+    main()
