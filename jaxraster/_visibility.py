@@ -106,7 +106,7 @@ def _merge(zbuf, idbuf, pixel, z, s):
     return zbuf, idbuf
 
 
-def _tile_class(state, members, tile: int, edges: Edges, planes, resolution):
+def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution):
     """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
@@ -123,7 +123,9 @@ def _tile_class(state, members, tile: int, edges: Edges, planes, resolution):
     count = jnp.where(padding, 0, tiles_x[idx] * tiles_y[idx])  # jobs per member
     ends = jnp.cumsum(count)
     starts = ends - count
-    total = ends[-1]
+    # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
+    too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * _BLOCK
+    total = eqx.error_if(ends[-1], too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
     jobs = max(1, _BLOCK // tile**2)
     slot = jnp.arange(jobs, dtype=jnp.int32)
     step = jnp.arange(tile, dtype=jnp.int32)[None, :]
@@ -177,5 +179,5 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     """
     h, w = resolution
     state = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
-    _, idbuf = _tile_class(state, live, _TILE, edges, planes, resolution)
+    _, idbuf = _merge_tiles(state, live, _TILE, edges, planes, resolution)
     return jnp.where(idbuf == _NONE, -1, idbuf).reshape(h, w)
