@@ -1,11 +1,15 @@
 """Q: how fast is rasterize + interpolate + diffuse shading, and its VJP, against peers?
 
 Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half the image under a
-perspective camera, and a full-screen triangle pair, at 256^2, 512^2 and 1024^2. Per configuration:
+perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 101,120 faces, the
+memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2. Per configuration:
 compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vertex colours and the
 light position), peak resident memory (each configuration runs in its own process). Peers, when
-installed, renders the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
-per-vertex colours, depth test and readback). Writes results.json and results.md.
+installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
+per-vertex colours, depth test and readback) and jaxrenderer (its Gouraud shader, in the virtual
+environment `--jaxrenderer-python`, which needs an old jax; `experiments/peers/jaxrenderer_peer.py`).
+jaxrenderer costs O(pixels x faces): it runs only where pixels x faces <= `--jaxrenderer-max-work`,
+under a timeout. Writes results.json and results.md.
 """
 
 import argparse
@@ -15,6 +19,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,6 +27,7 @@ import numpy as np
 
 SUBDIVISIONS = [2, 3, 4, 5, 6]
 RESOLUTIONS = [256, 512, 1024]
+PEERS = Path(__file__).parent / "peers"
 
 
 def scene(kind: str):
@@ -33,7 +39,10 @@ def scene(kind: str):
         faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
         vp = np.eye(4, dtype=np.float32)  # the quad is the whole screen in NDC
     else:
-        mesh = trimesh.creation.icosphere(subdivisions=int(kind[3:]))
+        if kind == "uv100k":
+            mesh = trimesh.creation.uv_sphere(radius=1.0, count=[160, 160])  # 101,120 faces
+        else:
+            mesh = trimesh.creation.icosphere(subdivisions=int(kind[3:]))
         pos, faces = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32)
         f = 1 / np.tan(0.4)
         near, far = 0.1, 10.0
@@ -140,12 +149,39 @@ def run_llvmpipe(kind: str, size: int, repeats: int):
     return {"forward_ms": 1e3 * float(np.median(times)), "renderer": renderer}
 
 
+def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: float, timeout_s: float):
+    """The same frame through jaxrenderer's Gouraud shader in its own environment, or None if absent."""
+    if not python.exists():
+        return None
+    pos, faces, colors, vp = scene(kind)
+    if size * size * len(faces) > max_work:
+        return {"status": "skipped", "why": f"pixels x faces > {max_work:.0e}"}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scene.npz"
+        np.savez(path, pos=pos, faces=faces, colors=colors, view=np.eye(4, dtype=np.float32), proj=vp,
+                 size=size, repeats=repeats)
+        limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # fail, not swap
+        try:
+            done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path)], cwd=tmp,
+                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit)
+        except subprocess.TimeoutExpired:
+            return {"status": "timeout", "why": f"over {timeout_s:.0f} s"}
+    if done.returncode != 0:
+        oom = done.returncode == -9 or any(m in done.stderr for m in ("RESOURCE_EXHAUSTED", "MemoryError", "bad_alloc"))
+        print(f"  jaxrenderer failed: {done.stderr[-500:]}", file=sys.stderr)
+        return {"status": "OOM" if oom else "error", "why": done.stderr[-200:]}
+    return {"status": "ok", **json.loads(done.stdout.splitlines()[-1])}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/bench_raster"))
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--sizes", type=int, nargs="*", default=RESOLUTIONS)
     parser.add_argument("--kinds", nargs="*", default=[f"ico{s}" for s in SUBDIVISIONS] + ["quad"])
+    parser.add_argument("--jaxrenderer-python", type=Path, default=Path("/opt/jr-venv/bin/python"))
+    parser.add_argument("--jaxrenderer-max-work", type=float, default=4e8, help="max pixels x faces")
+    parser.add_argument("--jaxrenderer-timeout", type=float, default=300.0, help="seconds per config")
     parser.add_argument("--one", nargs=2, metavar=("KIND", "SIZE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
@@ -158,10 +194,12 @@ def main():
             cmd = [sys.executable, __file__, "--one", kind, str(size), "--repeats", str(args.repeats)]
             row = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
             row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats)
+            row["jaxrenderer"] = run_jaxrenderer(kind, size, args.repeats, args.jaxrenderer_python,
+                                                 args.jaxrenderer_max_work, args.jaxrenderer_timeout)
             rows.append(row)
             print(f"{kind:6s} {size:5d}^2 F={row['faces']:6d}  compile {row['compile_s']:.2f}s  "
                   f"fwd {row['forward_ms']:8.2f} ms  vjp {row['vjp_ms']:8.2f} ms  peak {row['peak_rss_mib']:.0f} MiB  "
-                  f"llvmpipe {_ms(row['llvmpipe'])}", flush=True)
+                  f"llvmpipe {_ms(row['llvmpipe'])}  jaxrenderer {_ms(row['jaxrenderer'])}", flush=True)
     machine = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
     (args.out / "results.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
     (args.out / "results.md").write_text(markdown(rows, machine))
@@ -169,20 +207,32 @@ def main():
 
 
 def _ms(peer):
-    return "-" if not peer else f"{peer['forward_ms']:.2f} ms"
+    if not peer:
+        return "-"
+    return f"{peer['forward_ms']:.2f} ms" if "forward_ms" in peer else f"{peer['status']} ({peer['why']})"
+
+
+def _ratio(peer, row):
+    """`peer ms (ratio to jaxraster)`, or why there is no number."""
+    if not peer:
+        return "-"
+    if "forward_ms" not in peer:
+        return peer["status"]
+    return f"{peer['forward_ms']:.2f} ({peer['forward_ms'] / row['forward_ms']:.2g}x)"
 
 
 def markdown(rows, machine) -> str:
-    head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | llvmpipe ms (ratio) |\n"
-            "|---|---|---|---|---|---|---|---|\n")
+    head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | llvmpipe ms (ratio) "
+            "| jaxrenderer ms (ratio) |\n|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
-        p = r["llvmpipe"]
-        peer = "-" if not p else f"{p['forward_ms']:.2f} ({p['forward_ms'] / r['forward_ms']:.2g}x)"
         lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
-                     f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {peer} |")
+                     f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {_ratio(r['llvmpipe'], r)} "
+                     f"| {_ratio(r.get('jaxrenderer'), r)} |")
+    why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
+                  and p["status"] != "error"})
     note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. Ratio = peer time / jaxraster time "
-            "(above 1: jaxraster is faster).\n")
+            "(above 1: jaxraster is faster). jaxrenderer " + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
 
 

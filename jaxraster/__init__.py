@@ -2,11 +2,24 @@
 
 import importlib.metadata
 
+from ._gradcheck import (
+    GradientCheck as GradientCheck,
+    GradientEntry as GradientEntry,
+    check_gradients as check_gradients,
+)
+from ._fit import ImageResiduals as ImageResiduals, Renderer as Renderer, renderer as renderer
 from ._interpolate import interpolate as interpolate
 from ._mesh import Mesh as Mesh, load_mesh as load_mesh, vertex_normals as vertex_normals
 from ._rasterize import Fragments as Fragments, rasterize as rasterize
 from ._render import Uniforms as Uniforms, phong_shaders as phong_shaders, render as render
 from ._safe import safe_div as safe_div, safe_normalize as safe_normalize, stable_mul as stable_mul
+from ._safe import safe_norm as safe_norm, safe_sqrt as safe_sqrt
+from ._soft import (
+    Layers as Layers,
+    SoftRaster as SoftRaster,
+    blend_layers as blend_layers,
+    rasterize_layers as rasterize_layers,
+)
 from ._segments import draw_segments as draw_segments, wireframe as wireframe
 from ._shading import (
     DirectionalLight as DirectionalLight,

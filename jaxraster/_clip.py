@@ -64,6 +64,20 @@ def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: 
     return out, jnp.sum(n_emit, axis=1, dtype=jnp.int32)
 
 
+def needs_clipping(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> Bool[Array, ""]:
+    """Whether any vertex is outside a clip plane, `_distance(v, plane) < 0`, decided on the same bits.
+
+    Written out per plane: with coefficients 0 and +-1 every product but `g w` is exact (`stable_mul`),
+    and adding the exact zeros changes at most the sign of a zero, which `< 0` does not see.
+    """
+    x, y, z, w = (tri_clip[..., i] for i in range(4))
+    planes = _clip_planes(resolution).astype(tri_clip.dtype)
+    gx_w = stable_mul(jnp.broadcast_to(planes[1, 3], w.shape), w)
+    gy_w = stable_mul(jnp.broadcast_to(planes[3, 3], w.shape), w)
+    outside = (z + w < 0) | (gx_w - x < 0) | (x + gx_w < 0) | (gy_w - y < 0) | (y + gy_w < 0)
+    return jnp.any(outside)
+
+
 def clip_triangles(
     tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]
 ) -> tuple[Float[Array, "F 6 3 4"], Float[Array, "F 6 3 3"], Bool[Array, "F 6"]]:
@@ -82,23 +96,12 @@ def clip_triangles(
     num = tri_clip.shape[0]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
     tri = jnp.concatenate([tri_clip, eye], axis=-1)  # (F, 3, 7): position and barycentrics
-    planes = _clip_planes(resolution)
+    verts = jnp.concatenate([tri, jnp.zeros((num, 8 - 3, 7), tri.dtype)], axis=1)
+    count = jnp.full((num,), 3, jnp.int32)
+    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
+    step = lambda carry, plane: (_clip_against(*carry, plane), None)
+    (verts, count), _ = jax.lax.scan(step, (verts, count), _clip_planes(resolution))
     j = jnp.arange(MAX_SUB)
-
-    def clip_all():
-        verts = jnp.concatenate([tri, jnp.zeros((num, 8 - 3, 7), tri.dtype)], axis=1)
-        count = jnp.full((num,), 3, jnp.int32)
-        # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
-        step = lambda carry, plane: (_clip_against(*carry, plane), None)
-        (verts, count), _ = jax.lax.scan(step, (verts, count), planes)
-        fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
-        return verts[:, fan], j[None, :] + 2 < count[:, None]
-
-    def clip_none():  # what clip_all gives, bit for bit, when no vertex is outside any plane
-        sub = jnp.concatenate([tri[:, None], jnp.zeros((num, MAX_SUB - 1, 3, 7), tri.dtype)], axis=1)
-        return sub, jnp.broadcast_to(j[None, :] == 0, (num, MAX_SUB))
-
-    outside = jnp.any(jax.vmap(lambda p: _distance(tri, p) < 0)(planes))
-    sub, valid = jax.lax.cond(outside, clip_all, clip_none)
-    return sub[..., :4], sub[..., 4:], valid
-
+    fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
+    sub = verts[:, fan]
+    return sub[..., :4], sub[..., 4:], j[None, :] + 2 < count[:, None]

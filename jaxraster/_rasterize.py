@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
-from ._clip import MAX_SUB, clip_triangles
+from ._clip import MAX_SUB, clip_triangles, needs_clipping
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream
@@ -62,54 +62,82 @@ def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Ar
 
 def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool):
     h, w = resolution
-    clip, bary, valid = clip_triangles(tri_clip, resolution)
-    clip, bary, valid = clip.reshape(-1, 3, 4), bary.reshape(-1, 3, 3), valid.reshape(-1)
-    window = _window(clip, resolution)
-    ndc_x = safe_div(clip[..., 0], clip[..., 3])
-    ndc_y = safe_div(clip[..., 1], clip[..., 3])
-    x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
-    edges = setup_edges(x, y)
-    on_screen = (
-        (jnp.max(x, axis=1) >= 0)
-        & (jnp.min(x, axis=1) <= SUBPIXEL * w)
-        & (jnp.max(y, axis=1) >= 0)
-        & (jnp.min(y, axis=1) <= SUBPIXEL * h)
-    )
-    # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
-    facing = edges.area_sign < 0 if cull_backfaces else edges.area_sign != 0
-    return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges)
+    num = tri_clip.shape[0]
+    # Opaque to XLA's constant folding: with the geometry a compile-time constant (a gradient with
+    # respect to colours only, say) XLA would evaluate this setup at compile time, very slowly.
+    tri_clip = jax.lax.optimization_barrier(tri_clip)
+
+    def setup(clip, bary, valid):  # any number of rows
+        window = _window(clip, resolution)
+        ndc_x = safe_div(clip[..., 0], clip[..., 3])
+        ndc_y = safe_div(clip[..., 1], clip[..., 3])
+        x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
+        edges = setup_edges(x, y)
+        on_screen = (
+            (jnp.max(x, axis=1) >= 0)
+            & (jnp.min(x, axis=1) <= SUBPIXEL * w)
+            & (jnp.max(y, axis=1) >= 0)
+            & (jnp.min(y, axis=1) <= SUBPIXEL * h)
+        )
+        # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
+        facing = edges.area_sign < 0 if cull_backfaces else edges.area_sign != 0
+        return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges)
+
+    def clipped(_):
+        clip, bary, valid = clip_triangles(tri_clip, resolution)
+        return setup(clip.reshape(-1, 3, 4), bary.reshape(-1, 3, 3), valid.reshape(-1))
+
+    def unclipped(first):  # clipped()'s live rows, bit for bit; fan triangles 1 to 5 are dead
+        dead = lambda a: jnp.zeros((num, MAX_SUB - 1, *a.shape[1:]), a.dtype)
+        return jax.tree.map(lambda a: jnp.concatenate([a[:, None], dead(a)], 1).reshape(-1, *a.shape[1:]), first)
+
+    # Set up once per triangle in the common case, not 6 times. (As an operand of `cond`, `first` is
+    # computed before the padding: fused into it, it would be computed element by element, far slower.)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
+    first = setup(tri_clip, eye, jnp.ones(num, bool))
+    return jax.lax.cond(needs_clipping(tri_clip, resolution), clipped, unclipped, first)
 
 
 def _fragments(
     sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, planes, resolution
 ) -> Fragments:
-    """Differentiable per-pixel barycentrics and depth of the winning (sub-)triangles."""
+    """Differentiable per-pixel barycentrics and depth of the winning (sub-)triangles.
+
+    Per-triangle values are gathered one column at a time: XLA on CPU fuses such gathers into the
+    per-pixel arithmetic (gathers of (H, W, 3, k) blocks are many times slower), and the columns of an
+    output that nobody reads are never gathered.
+    """
     h, w = resolution
     hit = sub_id >= 0
     s = jnp.where(hit, sub_id, 0)
-    tri = tri_clip[s // MAX_SUB]  # (H, W, 3, 4)
+    f = s // MAX_SUB
     xc, yc = pixel_centres(resolution, tri_clip.dtype)
     xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
-    x, y, ww = tri[..., 0], tri[..., 1], tri[..., 3]
-    j, k = jnp.array([1, 2, 0]), jnp.array([2, 0, 1])
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
-    lam = (
-        xn[..., None] * (y[..., j] * ww[..., k] - y[..., k] * ww[..., j])
-        + yn[..., None] * (x[..., k] * ww[..., j] - x[..., j] * ww[..., k])
-        + (x[..., j] * y[..., k] - x[..., k] * y[..., j])
-    )
-    bary = safe_div(lam, lam[..., 0:1] + lam[..., 1:2] + lam[..., 2:3])
-    # Screen-affine barycentrics inside the sub-triangle, mapped back to the original triangle.
-    win = sub.window[s]  # (H, W, 3, 3)
-    ex = win[..., 0] - xc[..., None]
-    ey = win[..., 1] - yc[..., None]
-    sub_area = ex[..., j] * ey[..., k] - ex[..., k] * ey[..., j]
-    screen = safe_div(sub_area, sub_area[..., 0:1] + sub_area[..., 1:2] + sub_area[..., 2:3])
-    vb = sub.bary[s]  # (H, W, 3 vertices, 3 barycentrics); sums written out (fast on CPU, see interpolate)
-    bary_screen = screen[..., 0:1] * vb[..., 0, :] + screen[..., 1:2] * vb[..., 1, :] + screen[..., 2:3] * vb[..., 2, :]
-    depth = plane_depth(planes[s], xc, yc)
+    # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
+    tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
+    x, y, ww = tri[:, :, 0], tri[:, :, 1], tri[:, :, 3]
+    lam = []
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        a = y[:, j] * ww[:, k] - y[:, k] * ww[:, j]
+        b = x[:, k] * ww[:, j] - x[:, j] * ww[:, k]
+        c = x[:, j] * y[:, k] - x[:, k] * y[:, j]
+        lam.append(xn * a[f] + yn * b[f] + c[f])
+    total = lam[0] + lam[1] + lam[2]
+    bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
+    # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
+    # cuts it into), mapped back to the original triangle through its vertices' barycentrics vb.
+    ex = [sub.window[:, i, 0][s] - xc for i in range(3)]
+    ey = [sub.window[:, i, 1][s] - yc for i in range(3)]
+    area = [ex[(i + 1) % 3] * ey[(i + 2) % 3] - ex[(i + 2) % 3] * ey[(i + 1) % 3] for i in range(3)]
+    total = area[0] + area[1] + area[2]
+    screen = [safe_div(area_i, total) for area_i in area]
+    vb = [[sub.bary[:, i, m][s] for m in range(3)] for i in range(3)]
+    bary_screen = jnp.stack([screen[0] * vb[0][m] + screen[1] * vb[1][m] + screen[2] * vb[2][m] for m in range(3)], -1)
+    depth = plane_depth(jnp.stack([planes[:, m][s] for m in range(5)], axis=-1), xc, yc)
     return Fragments(
-        triangle_id=jnp.where(hit, s // MAX_SUB, -1),
+        triangle_id=jnp.where(hit, f, -1),
         bary=jnp.where(hit[..., None], bary, 0),
         bary_screen=jnp.where(hit[..., None], bary_screen, 0),
         depth=jnp.where(hit, depth, 1),
@@ -160,8 +188,8 @@ def rasterize_reference(
     return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_all_pairs)
 
 
-def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
-    resolution = check_resolution(resolution)
+def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F 3 4"], _SubTriangles, Array]:
+    """Checked inputs to `(tri_clip, sub-triangles, depth planes)`, the input of every resolver."""
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
     pos_clip = finite_or_error(pos_clip, "pos_clip")
@@ -170,7 +198,12 @@ def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragment
     if faces.shape[0] == 0:
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
-    planes = depth_plane(sub.window)
+    return tri_clip, sub, depth_plane(sub.window)
+
+
+def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
+    resolution = check_resolution(resolution)
+    tri_clip, sub, planes = _setup(pos_clip, faces, resolution, cull_backfaces)
     edges, frozen = jax.lax.stop_gradient((sub.edges, planes))
     sub_id = resolve(edges, frozen, sub.live, resolution)
     return _fragments(sub_id, tri_clip, sub, planes, resolution)

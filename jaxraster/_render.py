@@ -29,6 +29,7 @@ from ._checks import check_faces, check_resolution
 from ._interpolate import interpolate
 from ._rasterize import Fragments, rasterize
 from ._shading import Light, Material, as_lights, phong, phong_terms
+from ._soft import Layers, SoftRaster, blend_layers, rasterize_layers
 from ._texture import FILTERS, WRAPS, sample_texture
 from ._transforms import normal_matrix
 
@@ -258,10 +259,8 @@ def vertex_stage(vertex_shader, attributes: PyTree, uniforms) -> tuple[Float[Arr
     return pos_clip, varyings
 
 
-def fragment_stage(
-    fragment_shader, varyings: PyTree, fragments: Fragments, faces, uniforms, *, background, perspective: bool
-) -> Float[Array, "H W C"]:
-    """Interpolate `varyings`, run the fragment shader at every pixel, fill the background."""
+def _shade(fragment_shader, varyings: PyTree, fragments: Fragments, faces, uniforms, perspective: bool):
+    """Interpolate `varyings` and run the fragment shader at every pixel: `(H, W, C)`."""
     resolution = fragments.triangle_id.shape
     if jax.tree.leaves(varyings):
         per_pixel = _interpolate_tree(varyings, fragments, faces, perspective)
@@ -271,11 +270,32 @@ def fragment_stage(
         color = jnp.broadcast_to(color, resolution + color.shape)
     if color.ndim != 3:
         raise ValueError(f"fragment_shader must return a (C,) colour, got shape {color.shape[2:]}")
+    return color
+
+
+def _fill(background, color: Array) -> Float[Array, " C"]:
     fill = jnp.zeros(color.shape[-1:], color.dtype) if background is None else jnp.asarray(background, color.dtype)
     if fill.shape != color.shape[-1:]:
         raise ValueError(f"background must have shape {color.shape[-1:]}, got {fill.shape}")
+    return fill
+
+
+def fragment_stage(
+    fragment_shader, varyings: PyTree, fragments: Fragments, faces, uniforms, *, background, perspective: bool
+) -> Float[Array, "H W C"]:
+    """Interpolate `varyings`, run the fragment shader at every pixel, fill the background."""
+    color = _shade(fragment_shader, varyings, fragments, faces, uniforms, perspective)
+    fill = _fill(background, color)
     hit = fragments.triangle_id >= 0
     return jnp.where(hit[..., None], color, jnp.broadcast_to(fill, color.shape))
+
+
+def soft_fragment_stage(
+    fragment_shader, varyings: PyTree, layers: Layers, faces, uniforms, *, gamma, background, perspective: bool
+) -> Float[Array, "H W C"]:
+    """`fragment_stage` for every layer of `layers`, blended by the soft z-test (`blend_layers`)."""
+    colors = jax.vmap(lambda f: _shade(fragment_shader, varyings, f, faces, uniforms, perspective))(layers.fragments)
+    return blend_layers(colors, layers, gamma=gamma, background=_fill(background, colors))
 
 
 @eqx.filter_jit
@@ -290,6 +310,7 @@ def render(
     background: Float[ArrayLike, " C"] | None = None,
     perspective: bool = True,
     cull_backfaces: bool = False,
+    soft: SoftRaster | None = None,
 ) -> Float[Array, "H W C"]:
     """Render triangles through a vertex shader and a fragment shader (module docstring).
 
@@ -307,13 +328,25 @@ def render(
     - `perspective`: perspective-correct interpolation of the varyings (default), or affine in screen
       space if False (OpenGL's `noperspective`). Keyword only.
     - `cull_backfaces`: as in `rasterize`. Keyword only.
+    - `soft`: `SoftRaster(layers, gamma, sigma)` to shade the `layers` nearest fragments of every
+      pixel and blend them with the soft z-test (and, with `sigma`, soft coverage): occlusion (and
+      silhouette) gradients, at `layers` times the shading cost. `None` (default): the hard z-test.
 
     **Returns:** `(H, W, C)` image, row 0 at the top. Differentiable in every array of `attributes`
-    and `uniforms` (positions and matrices through the barycentrics, visibility held fixed).
+    and `uniforms` (positions and matrices through the barycentrics, visibility held fixed; with
+    `soft`, also through the depths and soft coverage of the layers).
     """
     resolution = check_resolution(resolution)
     faces = check_faces(faces)
     pos_clip, varyings = vertex_stage(vertex_shader, attributes, uniforms)
+    if soft is not None:
+        layers = rasterize_layers(
+            pos_clip, faces, resolution=resolution, layers=soft.layers, sigma=soft.sigma, cull_backfaces=cull_backfaces
+        )
+        return soft_fragment_stage(
+            fragment_shader, varyings, layers, faces, uniforms, gamma=soft.gamma, background=background,
+            perspective=perspective,
+        )
     fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces)
     return fragment_stage(
         fragment_shader, varyings, fragments, faces, uniforms, background=background, perspective=perspective

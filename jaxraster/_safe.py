@@ -1,5 +1,20 @@
 """Numerically safe building blocks: finite values and gradients everywhere ("double where"), and
-products that round the same in every compiled program."""
+products that round the same in every compiled program.
+
+The guards, for user shaders as for the built-in ones (`tiny` is the dtype's smallest normal number,
+about 1.2e-38 in float32 and 2.2e-308 in float64):
+
+- `safe_div(num, den)`: 0, with zero gradient, where `|den| <= tiny`;
+- `safe_normalize(v)`: 0, with zero gradient, where `|v|^2 <= tiny` (so `|v|` below about 1.1e-19 in
+  float32, 1.5e-154 in float64); also 0 where `|v|^2` overflows (`|v|` above about 1.8e19 in float32);
+- `safe_sqrt(x)`: 0, with zero gradient, where `x <= tiny` (negative `x` included);
+- `safe_norm(v)`: exact for any finite `v` (scaled, so `|v|^2` neither overflows nor underflows), 0
+  with zero gradient only for the zero vector;
+- `clamped_pow(x, e)` (in `jaxraster`, from `_shading`): `x ** e` with `0 ** 0 = 1`, zero gradients
+  where `x <= tiny`.
+
+Away from the guards each is the plain formula, and its gradient is the exact derivative.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +34,13 @@ def safe_div(num: ArrayLike, den: ArrayLike) -> Array:
 
 
 def safe_normalize(v: Float[ArrayLike, "... D"]) -> Float[Array, "... D"]:
-    """`v / |v|` along the last axis; a zero (or subnormal-length) vector maps to 0 with zero gradient."""
+    """`v / |v|` along the last axis; a zero vector maps to 0 with zero gradient.
+
+    The test is on the squared length: where `|v|^2` is below the smallest normal number (`|v|` below
+    about 1.1e-19 in float32) the result is 0 with zero gradient. Above it the gradient
+    `(I - u u^T) / |v|` is finite. Where `|v|^2` overflows to inf (`|v|` above about 1.8e19 in float32)
+    the result is 0 too, with finite (zero) gradient.
+    """
     v = jnp.asarray(v)
     n2 = sum(v[..., i : i + 1] * v[..., i : i + 1] for i in range(v.shape[-1]))  # written out: fast on CPU
     ok = n2 > tiny(v.dtype)
@@ -45,3 +66,30 @@ def stable_mul(a: Float[Array, "*S"], b: Float[Array, "*S"]) -> Float[Array, "*S
     ah, al = _split(a)
     bh, bl = _split(b)
     return ((ah * bh + ah * bl) + al * bh) + al * bl
+
+
+def safe_sqrt(x: Float[ArrayLike, "*S"]) -> Float[Array, "*S"]:
+    """`sqrt(x)`, and 0 with zero gradient where `x` is below the smallest normal number (negative `x`
+    included), so the gradient `1 / (2 sqrt(x))` stays finite (below about 4.6e18 in float32)."""
+    x = jnp.asarray(x)
+    ok = x > tiny(x.dtype)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1)), 0)
+
+
+def safe_norm(v: Float[ArrayLike, "... D"], *, keepdims: bool = False) -> Float[Array, "..."]:
+    """Euclidean length `|v|` along the last axis, with gradient `v / |v|` and 0 (zero gradient) at `v = 0`.
+
+    Computed as `m |v / m|` with `m = max_i |v_i|`, so neither `|v|^2` overflows (huge coordinates)
+    nor underflows (tiny vectors): the value is accurate and the gradient a unit vector for every
+    nonzero finite `v` (subnormal entries count as zero where the hardware flushes them).
+    `keepdims` keeps the last axis, with size 1. Keyword only.
+    """
+    v = jnp.asarray(v)
+    # |v| = m |v / m| for any constant m > 0, so m carries no gradient (its derivative terms cancel
+    # exactly, but m^2 would overflow or underflow in them).
+    m = jax.lax.stop_gradient(jnp.max(jnp.abs(v), axis=-1, keepdims=True))
+    ok = m > 0
+    scaled = v / jnp.where(ok, m, 1)
+    n2 = sum(scaled[..., i : i + 1] * scaled[..., i : i + 1] for i in range(v.shape[-1]))
+    norm = jnp.where(ok, m * jnp.sqrt(jnp.where(ok, n2, 1)), 0)
+    return norm if keepdims else norm[..., 0]

@@ -132,11 +132,24 @@ def _dot(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, ""]:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+@jax.custom_jvp
 def _unit(v: Float[Array, "3"]) -> Float[Array, "3"]:
     """`safe_normalize` for one 3-vector: `v / |v|`, and 0 with zero gradient for a (near) zero `v`."""
     n2 = _dot(v, v)
     ok = n2 > tiny(v.dtype)
     return jnp.where(ok, v * jax.lax.rsqrt(jnp.where(ok, n2, 1)), 0)
+
+
+@_unit.defjvp
+def _unit_jvp(primals, tangents):
+    # d(v / |v|) = (dv - u <u, dv>) / |v|. Differentiating `v * rsqrt(n2)` directly forms |v|^-3,
+    # which overflows float32 for |v| below about 1e-13 (inf and NaN gradients for tiny normals).
+    (v,), (dv,) = primals, tangents
+    n2 = _dot(v, v)
+    ok = n2 > tiny(v.dtype)
+    r = jax.lax.rsqrt(jnp.where(ok, n2, 1))
+    u = jnp.where(ok, v * r, 0)
+    return u, jnp.where(ok, (dv - u * _dot(u, dv)) * r, 0)
 
 
 def _to_light(light: Light, position: Float[Array, "3"]) -> Float[Array, "3"]:

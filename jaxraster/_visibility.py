@@ -79,15 +79,16 @@ def resolve_all_pairs(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Arra
     return best
 
 
-def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution):
-    """Pixel-centre bounding boxes `(c0, r0, cols, rows)` clipped to the viewport (empty: 0 cols)."""
+def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution, margin=0):
+    """Pixel-centre bounding boxes `(c0, r0, cols, rows)`, grown by `margin` units (1/256 px) on every
+    side and clipped to the viewport (empty: 0 cols)."""
     h, w = resolution
     half = SUBPIXEL // 2
-    # Pixel c is a candidate when its centre 256 c + 128 lies in [min x, max x].
-    c0 = jnp.maximum(0, -((half - jnp.min(x, axis=1)) // SUBPIXEL))
-    c1 = jnp.minimum(w - 1, (jnp.max(x, axis=1) - half) // SUBPIXEL)
-    r0 = jnp.maximum(0, -((half - jnp.min(y, axis=1)) // SUBPIXEL))
-    r1 = jnp.minimum(h - 1, (jnp.max(y, axis=1) - half) // SUBPIXEL)
+    # Pixel c is a candidate when its centre 256 c + 128 lies in [min x - margin, max x + margin].
+    c0 = jnp.maximum(0, -((half - jnp.min(x, axis=1) + margin) // SUBPIXEL))
+    c1 = jnp.minimum(w - 1, (jnp.max(x, axis=1) + margin - half) // SUBPIXEL)
+    r0 = jnp.maximum(0, -((half - jnp.min(y, axis=1) + margin) // SUBPIXEL))
+    r1 = jnp.minimum(h - 1, (jnp.max(y, axis=1) + margin - half) // SUBPIXEL)
     return c0, r0, jnp.maximum(c1 - c0 + 1, 0), jnp.maximum(r1 - r0 + 1, 0)
 
 
@@ -106,17 +107,40 @@ def _merge(zbuf, idbuf, pixel, z, s):
     return zbuf, idbuf
 
 
-def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution):
+def _nearest_edge_point(e: Edges, px: Int[Array, "J T"], py: Int[Array, "J T"], dtype):
+    """For candidate centres (`py` rows, `px` columns, in 1/256 px) of each job's snapped triangle:
+    `(d2, qx, qy)` `(J, T, T)`, the squared distance in pixels to the nearest point `q` of the
+    triangle's edges, and `q` in window coordinates."""
+    best = None
+    for k in range(3):
+        ax = ((px - e.xa[:, k, None]).astype(dtype) / SUBPIXEL)[:, None, :]
+        ay = ((py - e.ya[:, k, None]).astype(dtype) / SUBPIXEL)[:, :, None]
+        dx, dy = e.dx[:, k, None, None].astype(dtype) / SUBPIXEL, e.dy[:, k, None, None].astype(dtype) / SUBPIXEL
+        t = jnp.clip((ax * dx + ay * dy) / jnp.maximum(dx * dx + dy * dy, 1 / SUBPIXEL**2), 0, 1)
+        rx, ry = ax - t * dx, ay - t * dy  # from q to the centre
+        here = (rx * rx + ry * ry, (px.astype(dtype)[:, None, :] / SUBPIXEL - rx), (py.astype(dtype)[:, :, None] / SUBPIXEL - ry))
+        best = here if best is None else jax.tree.map(lambda a, b: jnp.where(here[0] < best[0], a, b), here, best)
+    return best
+
+
+def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, floor=None, reach2=None):
     """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
     `_BLOCK // tile^2` jobs per loop iteration. Within a job the edge functions and the depth plane are
     separable, `E(c, r) = dx (p_y(r) - y_a) - dy (p_x(c) - x_a)`: the exact products are formed per
     row and per column, and each candidate costs three exact comparisons and two additions.
+
+    With `floor` (flat depth and index buffers of a previous layer), only fragments whose key
+    (depth, index) is lexicographically greater than the pixel's floor count: the next layer. With
+    `reach2` (squared pixels), a fragment is also produced at centres outside the triangle within
+    `sqrt(reach2)` of one of its edges (soft coverage's support), with the depth of the triangle's
+    point nearest to the centre.
     """
     h, w = resolution
     num = members.shape[0]
-    c0, r0, cols, rows = _pixel_boxes(edges.xa, edges.ya, resolution)
+    margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
+    c0, r0, cols, rows = _pixel_boxes(edges.xa, edges.ya, resolution, margin)
     tiles_x, tiles_y = -(-cols // tile), -(-rows // tile)
     idx, n_members = compact(members)
     padding = jnp.arange(num) >= n_members
@@ -162,9 +186,18 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution):
         z = plane_depth(
             plane[:, None, None, :], col.astype(plane.dtype)[:, None, :] + 0.5, row.astype(plane.dtype)[:, :, None] + 0.5
         )
+        if reach2 is not None:  # outside: the depth of the nearest point of the triangle
+            d2, qx, qy = _nearest_edge_point(e, px, py, plane.dtype)
+            near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
+            z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
+            inside |= near
         z = jnp.where(inside, z, jnp.inf).reshape(-1)
         pixel = (row[:, :, None] * w + col[:, None, :]).reshape(-1)
         sub = jnp.broadcast_to(s[:, None, None], inside.shape).reshape(-1)
+        if floor is not None:
+            z_floor = floor[0].at[pixel].get(mode="fill", fill_value=jnp.inf)
+            id_floor = floor[1].at[pixel].get(mode="fill", fill_value=_NONE)
+            z = jnp.where((z > z_floor) | ((z == z_floor) & (sub > id_floor)), z, jnp.inf)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
@@ -181,3 +214,29 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     state = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
     _, idbuf = _merge_tiles(state, live, _TILE, edges, planes, resolution)
     return jnp.where(idbuf == _NONE, -1, idbuf).reshape(h, w)
+
+
+def resolve_layers(
+    edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, layers: int, reach2=None
+) -> Int[Array, "K H W"]:
+    """Depth peeling: `(K, H, W)` int32, the `K = layers` nearest fragments of every pixel in order of
+    (depth, index), `-1` past the last. Layer 0 is `resolve_stream`'s result, bit for bit.
+
+    Layer k is a stream pass that keeps only fragments behind layer k - 1's key; passes stop as soon as
+    one finds nothing. With `reach2`, fragments include soft coverage's support (`_merge_tiles`).
+    """
+    h, w = resolution
+    fresh = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
+
+    def peel(carry, _):
+        floor, more = carry
+        z, ids = jax.lax.cond(
+            more,
+            lambda: _merge_tiles(fresh, live, _TILE, edges, planes, resolution, floor, reach2),
+            lambda: fresh,
+        )
+        return ((z, ids), jnp.any(ids != _NONE)), ids
+
+    start = (jnp.full(h * w, -jnp.inf, planes.dtype), jnp.full(h * w, -1, jnp.int32))
+    _, ids = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
+    return jnp.where(ids == _NONE, -1, ids).reshape(layers, h, w)

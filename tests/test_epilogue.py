@@ -1,0 +1,72 @@
+"""The setup's fast path for frames that need no clipping: the same decision and the same output as
+the clipping path."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxraster as jr
+from jaxraster._clip import _clip_planes, _distance, needs_clipping
+
+RES = (37, 53)
+
+
+def _soup(seed, n=60, dtype=np.float32):
+    """Triangles inside the viewport and in front of the near plane: nothing to clip."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-0.8, 0.8, size=(n, 1, 2)) + 0.3 * rng.normal(size=(n, 3, 2))
+    z = rng.uniform(-0.9, 1.1, size=(n, 3, 1))
+    w = rng.uniform(0.5, 2.0, size=(n, 3, 1))
+    return np.concatenate([xy * w, z * w, w], -1).reshape(-1, 4).astype(dtype), np.arange(3 * n).reshape(n, 3)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_needs_clipping_is_distance_below_zero(request, dtype):
+    """The written-out test agrees with `_distance < 0` on every vertex, including vertices exactly on
+    a plane and one ulp to either side of it."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.uniform(0.1, 3.0, 400), dtype)
+    g = _clip_planes(RES).astype(dtype)[1:, 3]  # gx, gx, gy, gy
+    on_plane = [
+        jnp.stack([rng.normal(size=400), rng.normal(size=400), -w, w], -1),  # z = -w
+        jnp.stack([g[0] * w, rng.normal(size=400), 0 * w, w], -1),  # x = gx w
+        jnp.stack([-g[0] * w, rng.normal(size=400), 0 * w, w], -1),
+        jnp.stack([rng.normal(size=400), g[2] * w, 0 * w, w], -1),  # y = gy w
+        jnp.stack([rng.normal(size=400), -g[2] * w, 0 * w, w], -1),
+    ]
+    verts = jnp.concatenate([jnp.asarray(v, dtype) for v in on_plane])
+    verts = jnp.concatenate([verts, jnp.nextafter(verts, jnp.inf), jnp.nextafter(verts, -jnp.inf)])
+    verts = jnp.concatenate([verts, jnp.zeros((1, 4), dtype)])  # 0 * w keeps signed zeros in play
+    got = jax.vmap(lambda v: needs_clipping(v[None, None], RES))(verts)
+    want = jnp.any(jnp.stack([_distance(verts, p) < 0 for p in _clip_planes(RES)]), axis=0)
+    assert 0 < int(want.sum()) < verts.shape[0]
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_unclipped_path_equals_clipping_path(seed):
+    """A frame that needs no clipping renders as through the clipping path: adding one triangle behind
+    the camera (clipped away entirely) forces that path and changes nothing, gradients included."""
+    pos, faces = _soup(seed)
+    assert not needs_clipping(jnp.asarray(pos)[faces], RES)
+    behind = np.array([[0, 0, 0, -1], [1, 0, 0, -1], [0, 1, 0, -1]], np.float32)
+    pos2, faces2 = np.concatenate([pos, behind]), np.concatenate([faces, len(pos) + np.arange(3)[None]])
+    assert needs_clipping(jnp.asarray(pos2)[faces2], RES)
+    ct = jax.random.normal(jax.random.key(seed), RES + (7,))
+
+    def render(p, f):
+        frags = jr.rasterize(p, f, resolution=RES)
+        loss = jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct)
+        return loss, frags
+
+    (_, fast), g_fast = jax.value_and_grad(render, has_aux=True)(jnp.asarray(pos), faces)
+    (_, clip), g_clip = jax.value_and_grad(render, has_aux=True)(jnp.asarray(pos2), faces2)
+    assert (np.asarray(fast.triangle_id) >= 0).mean() > 0.5
+    np.testing.assert_array_equal(fast.triangle_id, clip.triangle_id)
+    np.testing.assert_array_equal(fast.depth, clip.depth)
+    np.testing.assert_allclose(fast.bary, clip.bary, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fast.bary_screen, clip.bary_screen, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(g_fast, g_clip[: len(pos)], rtol=1e-5, atol=1e-5 * np.abs(g_fast).max())
