@@ -163,7 +163,7 @@ def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: 
         limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # fail, not swap
         try:
             done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path)], cwd=tmp,
-                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit)
+                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit, check=False)
         except subprocess.TimeoutExpired:
             return {"status": "timeout", "why": f"over {timeout_s:.0f} s"}
     if done.returncode != 0:
