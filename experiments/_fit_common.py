@@ -1,6 +1,7 @@
 """What the inverse-rendering experiments (`fit_light.py`, `fit_material.py`, `fit_texture.py`) share:
 the solvers, timed solves, per-step histories, image metrics, PNGs, a line plot and a markdown table."""
 
+import argparse
 import importlib.metadata
 import json
 import os
@@ -175,3 +176,28 @@ def _finite(x):
 def write_json(path: Path, data: dict) -> None:
     """`data` as JSON; non-finite numbers (the PSNR of identical images) as null."""
     path.write_text(json.dumps(_finite(data), indent=2))
+
+
+def arguments(doc: str, name: str, *, size: int = 256, adam_steps: int, adam_lr: float,
+              solver_tolerances: bool = True) -> argparse.ArgumentParser:
+    """The options every fit script has: `--out`, `--size`, Adam's, and (for optimistix's solvers)
+    `--rtol`, `--atol`, `--max-steps`."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("out") / name, help="output folder")
+    parser.add_argument("--size", type=int, default=size, help="image height and width in pixels")
+    if solver_tolerances:
+        parser.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of LM, GN and BFGS")
+        parser.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance of LM, GN and BFGS")
+        parser.add_argument("--max-steps", type=int, default=200, help="step limit of LM, GN and BFGS")
+    parser.add_argument("--adam-steps", type=int, default=adam_steps, help="Adam steps")
+    parser.add_argument("--adam-lr", type=float, default=adam_lr, help="Adam learning rate")
+    return parser
+
+
+def report(out: Path, summary: dict, rows: list[dict], columns: list[tuple[str, str, str]]) -> dict:
+    """Write `summary` to `out/results.json`, print the table of `rows`; returns `summary`."""
+    write_json(out / "results.json", summary)
+    print()
+    print(table(rows, columns))
+    print(f"\nwrote {out}/results.json and PNGs")
+    return summary

@@ -31,7 +31,6 @@ start) to `--out`, and prints a markdown table.
 Run: `python experiments/fit_light.py --out out/fit_light --peer mitsuba`.
 """
 
-import argparse
 import glob
 import os
 import tempfile
@@ -42,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from _fit_common import history, image_metrics, machine, plot, save_png, snake, solve, solver, table, timed, write_json
+from _fit_common import arguments, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -277,29 +276,18 @@ def main(args) -> dict:
         "starts": [np.asarray(position_of(s)).tolist() for s in starts],
         "solvers": results, "peers": peers, "machine": machine(),
     }
-    write_json(out / "results.json", summary)
     rows = [{**r[c], "label": r["label"], "condition": c.replace("_", "-"), "compile_seconds": r["compile_seconds"]}
             for r in results.values() for c in ["noise_free", "noisy"]]
     rows += [{**p, "condition": "noise-free"} for p in peers.values()]
-    print()
-    print(table(rows, COLUMNS))
-    print(f"\nwrote {out}/results.json and PNGs")
-    return summary
+    return report(out, summary, rows, COLUMNS)
 
 
 def parse(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("out/fit_light"), help="output folder")
-    parser.add_argument("--size", type=int, default=256, help="image height and width in pixels")
+    parser = arguments(__doc__, "fit_light", adam_steps=100, adam_lr=0.05)
     parser.add_argument("--views", type=int, default=1, help="number of target images (cameras)")
     parser.add_argument("--starts", type=int, default=5, help="random starts per solver and condition")
     parser.add_argument("--noise", type=float, default=0.02, help="standard deviation of the noisy targets' noise")
     parser.add_argument("--fit-color", action="store_true", help="also recover the light's RGB colour")
-    parser.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of LM, GN and BFGS")
-    parser.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance of LM, GN and BFGS")
-    parser.add_argument("--max-steps", type=int, default=200, help="step limit of LM, GN and BFGS")
-    parser.add_argument("--adam-steps", type=int, default=100, help="Adam steps (jaxraster and Mitsuba)")
-    parser.add_argument("--adam-lr", type=float, default=0.05, help="Adam learning rate (jaxraster and Mitsuba)")
     parser.add_argument("--peer", choices=["mitsuba"], help="also run the task with this renderer, if installed")
     parser.add_argument("--mitsuba-spp", type=int, default=4, help="Mitsuba samples per pixel")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")

@@ -19,7 +19,6 @@ Writes `results.json`, `target.png`, `fit_<solver>.png` (from the noisy target) 
 Run: `python experiments/fit_material.py --out out/fit_material`.
 """
 
-import argparse
 from pathlib import Path
 
 import equinox as eqx
@@ -27,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from _fit_common import history, image_metrics, machine, plot, save_png, snake, solve, solver, table, timed, write_json
+from _fit_common import arguments, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -125,26 +124,15 @@ def main(args) -> dict:
         "true_material": TRUE.tolist(), "faces": int(mesh.faces.shape[0]), "setup_seconds": setup_seconds,
         "starts": [to_material(s).tolist() for s in starts], "solvers": results, "machine": machine(),
     }
-    write_json(out / "results.json", summary)
     rows = [{"label": r["label"], "condition": c.replace("_", "-"), "compile_seconds": r["compile_seconds"], **r[c]}
             for r in results.values() for c in ["noise_free", "noisy"]]
-    print()
-    print(table(rows, COLUMNS))
-    print(f"\nwrote {out}/results.json and PNGs")
-    return summary
+    return report(out, summary, rows, COLUMNS)
 
 
 def parse(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("out/fit_material"), help="output folder")
-    parser.add_argument("--size", type=int, default=256, help="image height and width in pixels")
+    parser = arguments(__doc__, "fit_material", adam_steps=200, adam_lr=0.05)
     parser.add_argument("--starts", type=int, default=5, help="random starts per solver and condition")
     parser.add_argument("--noise", type=float, default=0.02, help="standard deviation of the noisy target's noise")
-    parser.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of LM, GN and BFGS")
-    parser.add_argument("--atol", type=float, default=1e-6, help="absolute tolerance of LM, GN and BFGS")
-    parser.add_argument("--max-steps", type=int, default=200, help="step limit of LM, GN and BFGS")
-    parser.add_argument("--adam-steps", type=int, default=200, help="Adam steps")
-    parser.add_argument("--adam-lr", type=float, default=0.05, help="Adam learning rate")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")
     return parser.parse_args(argv)
 

@@ -33,7 +33,6 @@ markdown table.
 Run: `python experiments/fit_texture.py --out out/fit_texture`.
 """
 
-import argparse
 from pathlib import Path
 
 import equinox as eqx
@@ -41,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
-from _fit_common import history, image_metrics, machine, plot, save_png, solve, solver, table, timed, write_json
+from _fit_common import arguments, history, image_metrics, machine, plot, report, save_png, solve, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -183,24 +182,16 @@ def main(args) -> dict:
         "faces": int(mesh.faces.shape[0]), "seen_texels": int(seen.sum()), "touched_texels": int(touched.sum()),
         "setup_seconds": setup_seconds, "solvers": results, "convergence": curves, "machine": machine(),
     }
-    write_json(out / "results.json", summary)
-    print()
-    print(table(list(results.values()), COLUMNS))
-    print(f"\nwrote {out}/results.json and PNGs")
-    return summary
+    return report(out, summary, list(results.values()), COLUMNS)
 
 
 def parse(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("out/fit_texture"), help="output folder")
-    parser.add_argument("--size", type=int, default=256, help="image height and width in pixels")
+    parser = arguments(__doc__, "fit_texture", adam_steps=300, adam_lr=0.02, solver_tolerances=False)
     parser.add_argument("--texture-size", type=int, default=128, help="texture height and width in texels")
     parser.add_argument("--gn-steps", type=int, default=1, help="Gauss-Newton steps")
     parser.add_argument("--lsmr-steps", type=int, default=500, help="iteration limit of LSMR")
     parser.add_argument("--cg-steps", type=int, default=64, help="iteration limit of CG")
     parser.add_argument("--tol", type=float, default=1e-6, help="rtol and atol of LSMR and CG")
-    parser.add_argument("--adam-steps", type=int, default=300, help="Adam steps")
-    parser.add_argument("--adam-lr", type=float, default=0.02, help="Adam learning rate")
     return parser.parse_args(argv)
 
 

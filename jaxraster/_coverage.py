@@ -19,6 +19,7 @@ right). With the interior on the positive side, an edge `a -> b` is top or left 
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -149,3 +150,18 @@ def plane_depth(plane: Float[Array, "*S 5"], x: Float[Array, "*S"], y: Float[Arr
     dz_x = stable_mul(plane[..., 1], x - plane[..., 3])
     dz_y = stable_mul(plane[..., 2], y - plane[..., 4])
     return jnp.maximum(plane[..., 0] + dz_x + dz_y, 0)
+
+
+def nearest_edge_point(x: tuple, y: tuple, px: Array, py: Array) -> tuple[Array, Array, Array]:
+    """`(d2, qx, qy)`: the point `q` of a triangle's edges nearest to the points `(px, py)` and its
+    squared distance, for the vertex coordinates `x`, `y` (three arrays each, broadcast against the
+    points). Soft coverage's distance; differentiable."""
+    best = None
+    for k in range(3):
+        ex, ey = x[(k + 1) % 3] - x[k], y[(k + 1) % 3] - y[k]
+        ax, ay = px - x[k], py - y[k]
+        t = jnp.clip(safe_div(ax * ex + ay * ey, ex * ex + ey * ey), 0, 1)
+        rx, ry = ax - t * ex, ay - t * ey  # from q to the point
+        here = (rx * rx + ry * ry, px - rx, py - ry)
+        best = here if best is None else jax.tree.map(lambda u, v: jnp.where(here[0] < best[0], u, v), here, best)
+    return best

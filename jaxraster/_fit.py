@@ -23,8 +23,8 @@ from jaxtyping import Array, ArrayLike, Float, Int, PyTree
 
 from ._checks import check_faces, check_resolution
 from ._rasterize import Fragments, rasterize
-from ._render import fragment_stage, soft_fragment_stage, vertex_stage
-from ._soft import SoftRaster, rasterize_layers
+from ._render import fragment_stage, render, vertex_stage
+from ._soft import SoftRaster
 
 _vertex_stage = eqx.filter_jit(vertex_stage)
 
@@ -57,22 +57,17 @@ class Renderer(eqx.Module):
     @eqx.filter_jit
     def __call__(self, params: PyTree) -> Float[Array, "H W C"]:
         attributes, uniforms = self.scene(params)
-        pos_clip, varyings = vertex_stage(self.vertex_shader, attributes, uniforms)
-        if self.soft is not None:
-            layers = rasterize_layers(pos_clip, self.faces, resolution=self.resolution, layers=self.soft.layers,
-                                      sigma=self.soft.sigma, cull_backfaces=self.cull_backfaces)
-            return soft_fragment_stage(
-                self.fragment_shader, varyings, layers, self.faces, uniforms, gamma=self.soft.gamma,
-                background=self.background, perspective=self.perspective,
+        if self.fragments is None:
+            return render(
+                self.vertex_shader, self.fragment_shader, attributes, self.faces, uniforms, resolution=self.resolution,
+                background=self.background, perspective=self.perspective, cull_backfaces=self.cull_backfaces,
+                soft=self.soft,
             )
-        fragments = self.fragments
-        if fragments is None:
-            fragments = rasterize(pos_clip, self.faces, resolution=self.resolution, cull_backfaces=self.cull_backfaces)
+        _, varyings = vertex_stage(self.vertex_shader, attributes, uniforms)
         return fragment_stage(
-            self.fragment_shader, varyings, fragments, self.faces, uniforms, background=self.background,
+            self.fragment_shader, varyings, self.fragments, self.faces, uniforms, background=self.background,
             perspective=self.perspective,
         )
-
 
 def renderer(
     vertex_shader: Callable,

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import check_resolution
-from ._coverage import SUBPIXEL, inside_edge, mul_exact, pixel_centres
+from ._coverage import SUBPIXEL, inside_edge, mul_exact, nearest_edge_point, pixel_centres
 from ._rasterize import Fragments, _fragments, _setup, _SubTriangles
 from ._safe import safe_div
 from ._visibility import resolve_layers
@@ -81,14 +81,7 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
                               e.owns[..., k])
     win = sub.window[s]  # (H, W, 3, 3), differentiable
     xc, yc = pixel_centres(resolution, win.dtype)
-    d2 = None
-    for k in range(3):  # the nearest point q of the triangle's edges, and its squared distance
-        ax, ay = xc - win[..., k, 0], yc - win[..., k, 1]
-        ex, ey = win[..., (k + 1) % 3, 0] - win[..., k, 0], win[..., (k + 1) % 3, 1] - win[..., k, 1]
-        t = jnp.clip(safe_div(ax * ex + ay * ey, ex * ex + ey * ey), 0, 1)
-        rx, ry = ax - t * ex, ay - t * ey
-        here = (rx * rx + ry * ry, xc - rx, yc - ry)
-        d2, qx, qy = here if d2 is None else jax.tree.map(lambda u, v: jnp.where(here[0] < d2, u, v), here, (d2, qx, qy))
+    d2, qx, qy = nearest_edge_point([win[..., k, 0] for k in range(3)], [win[..., k, 1] for k in range(3)], xc, yc)
     logit = jnp.where(hit, jnp.where(inside, d2, -d2) / sigma, 0)
     # Outside its triangle a fragment takes the values at q: screen-affine barycentrics of q in the
     # sub-triangle, made perspective-correct by 1/w (w > 0 after clipping), mapped to the triangle.

@@ -26,6 +26,7 @@ from ._coverage import (
     col_terms,
     inside_edge,
     mul_exact,
+    nearest_edge_point,
     pixel_centres,
     plane_depth,
     row_terms,
@@ -107,22 +108,6 @@ def _merge(zbuf, idbuf, pixel, z, s):
     return zbuf, idbuf
 
 
-def _nearest_edge_point(e: Edges, px: Int[Array, "J T"], py: Int[Array, "J T"], dtype):
-    """For candidate centres (`py` rows, `px` columns, in 1/256 px) of each job's snapped triangle:
-    `(d2, qx, qy)` `(J, T, T)`, the squared distance in pixels to the nearest point `q` of the
-    triangle's edges, and `q` in window coordinates."""
-    best = None
-    for k in range(3):
-        ax = ((px - e.xa[:, k, None]).astype(dtype) / SUBPIXEL)[:, None, :]
-        ay = ((py - e.ya[:, k, None]).astype(dtype) / SUBPIXEL)[:, :, None]
-        dx, dy = e.dx[:, k, None, None].astype(dtype) / SUBPIXEL, e.dy[:, k, None, None].astype(dtype) / SUBPIXEL
-        t = jnp.clip((ax * dx + ay * dy) / jnp.maximum(dx * dx + dy * dy, 1 / SUBPIXEL**2), 0, 1)
-        rx, ry = ax - t * dx, ay - t * dy  # from q to the centre
-        here = (rx * rx + ry * ry, (px.astype(dtype)[:, None, :] / SUBPIXEL - rx), (py.astype(dtype)[:, :, None] / SUBPIXEL - ry))
-        best = here if best is None else jax.tree.map(lambda a, b: jnp.where(here[0] < best[0], a, b), here, best)
-    return best
-
-
 def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, floor=None, reach2=None):
     """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
@@ -187,7 +172,11 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             plane[:, None, None, :], col.astype(plane.dtype)[:, None, :] + 0.5, row.astype(plane.dtype)[:, :, None] + 0.5
         )
         if reach2 is not None:  # outside: the depth of the nearest point of the triangle
-            d2, qx, qy = _nearest_edge_point(e, px, py, plane.dtype)
+            corner = lambda a, k: a[:, k, None, None].astype(plane.dtype) / SUBPIXEL  # (jobs, 1, 1), pixels
+            d2, qx, qy = nearest_edge_point(
+                [corner(e.xa, k) for k in range(3)], [corner(e.ya, k) for k in range(3)],
+                (px.astype(plane.dtype) / SUBPIXEL)[:, None, :], (py.astype(plane.dtype) / SUBPIXEL)[:, :, None],
+            )
             near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
             z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
             inside |= near
