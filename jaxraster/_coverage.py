@@ -118,6 +118,23 @@ def col_terms(edges: Edges, cols: Int[Array, " C"]) -> tuple:
     return mul_exact(edges.dy[..., None], px - edges.xa[..., None])
 
 
+def tile_threshold(
+    dx: Int[Array, "*S"], dy: Int[Array, "*S"], ox: Int[Array, "*S"], oy: Int[Array, "*S"], owns: Bool[Array, "*S"]
+) -> Int[Array, "*S"]:
+    """One edge's coverage test over a tile of pixel centres as one int32 comparison per pixel.
+
+    `(ox, oy) = p0 - a` is the offset of the tile's first centre `p0` from the edge's start `a`. The centre
+    `i` rows below and `j` columns right of `p0` has `E = E(p0) + 256 (dx i - dy j)`, so it is covered
+    (`E > 0`, or `E = 0` on an owned edge) exactly when `dx i - dy j > T = floor((-E(p0) - owns) / 256)`.
+    `T` is clamped to about `+-2^30`, which changes no comparison for `0 <= i, j < 4`
+    (`|dx i - dy j| < 3 2^28`).
+    """
+    h1, l1 = mul_exact(dx, oy)
+    h2, l2 = mul_exact(dy, ox)
+    high = jnp.clip(h2 - h1, -(1 << 10), 1 << 10)  # -E(p0) = (h2 - h1) 2^28 + (l2 - l1)
+    return (high << 20) + ((l2 - l1 - owns.astype(jnp.int32)) >> 8)  # >> is floor division
+
+
 def inside_edge(row: tuple, col: tuple, owns: Bool[Array, "*S"]) -> Bool[Array, "*S"]:
     """Coverage by one edge from broadcast row and column terms: `E > 0`, or `E == 0` on an owned edge."""
     return greater(row, col) | (equal(row, col) & owns)

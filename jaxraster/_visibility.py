@@ -25,16 +25,16 @@ from ._coverage import (
     Edges,
     col_terms,
     inside_edge,
-    mul_exact,
     nearest_edge_point,
     pixel_centres,
     plane_depth,
     row_terms,
+    tile_threshold,
 )
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = 2**16  # candidate fragments per block of the stream resolver
-_TILE = 4  # job size of the stream resolver, in pixels per side
+_TILE = 4  # job size of the stream resolver, in pixels per side (at most 4: `tile_threshold`)
 _NONE = jnp.iinfo(jnp.int32).max
 
 
@@ -108,6 +108,13 @@ def _merge(zbuf, idbuf, pixel, z, s):
     return zbuf, idbuf
 
 
+def _materialized(tree, token: Int[Array, ""]):
+    """`tree`, computed once into memory (`token >= 0` always holds). XLA:CPU fuses cheap producers into
+    every consumer loop, so per-job values would be recomputed per candidate and candidates per scatter;
+    `optimization_barrier` does not survive its pipeline, a `cond` does."""
+    return jax.lax.cond(token >= 0, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), tree)
+
+
 def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, floor=None, reach2=None):
     """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
@@ -158,15 +165,16 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         ok_row = row < (r0[s] + rows[s])[:, None]
         e = jax.tree.map(lambda a: a[s], edges)
         px, py = SUBPIXEL * col + SUBPIXEL // 2, SUBPIXEL * row + SUBPIXEL // 2
+        # Per job: each edge's threshold and steps, `inside(i, j) = row_step[i] > col_step[j]`.
+        rows_k, cols_k = [], []
+        for k in range(3):
+            t = tile_threshold(e.dx[:, k], e.dy[:, k], px[:, 0] - e.xa[:, k], py[:, 0] - e.ya[:, k], e.owns[:, k])
+            rows_k.append(e.dx[:, k, None] * step)
+            cols_k.append(t[:, None] + e.dy[:, k, None] * step)
+        rows_k, cols_k, ok_row, ok_col = _materialized((rows_k, cols_k, ok_row, ok_col), first)
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
-            r_term = mul_exact(e.dx[:, k, None], py - e.ya[:, k, None])
-            c_term = mul_exact(e.dy[:, k, None], px - e.xa[:, k, None])
-            inside &= inside_edge(
-                (r_term[0][:, :, None], r_term[1][:, :, None]),
-                (c_term[0][:, None, :], c_term[1][:, None, :]),
-                e.owns[:, k, None, None],
-            )
+            inside &= rows_k[k][:, :, None] > cols_k[k][:, None, :]
         plane = planes[s]
         z = plane_depth(
             plane[:, None, None, :], col.astype(plane.dtype)[:, None, :] + 0.5, row.astype(plane.dtype)[:, :, None] + 0.5
@@ -187,6 +195,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             z_floor = floor[0].at[pixel].get(mode="fill", fill_value=jnp.inf)
             id_floor = floor[1].at[pixel].get(mode="fill", fill_value=_NONE)
             z = jnp.where((z > z_floor) | ((z == z_floor) & (sub > id_floor)), z, jnp.inf)
+        # Materialized: fused into the merge's scatters, the test would be recomputed for each of them.
+        z, pixel = _materialized((z, pixel), first)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]

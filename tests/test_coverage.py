@@ -192,3 +192,34 @@ def test_exact_at_large_resolution(resolution):
     for i in range(len(tri)):
         want = scanline_triangle(xs[3 * i : 3 * i + 3], ys[3 * i : 3 * i + 3], resolution)
         np.testing.assert_array_equal(got[i], want)
+
+
+def test_tile_threshold_matches_exact_edge_function():
+    """The stream resolver's one-comparison edge test equals the exact integer edge function (Python
+    ints) at the 4 x 4 centres of a tile, for coordinates across the whole guard band and for ties."""
+    from jaxraster._coverage import _UNIT_BOUND, tile_threshold
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    scale = rng.choice([2**8, 2**14, 2**20, 2 * _UNIT_BOUND], n)
+    dx = (rng.uniform(-1, 1, n) * scale).astype(np.int64)
+    dy = (rng.uniform(-1, 1, n) * scale).astype(np.int64)
+    ox = (rng.uniform(-1, 1, n) * (_UNIT_BOUND + 2**22)).astype(np.int64)
+    oy = (rng.uniform(-1, 1, n) * (_UNIT_BOUND + 2**22)).astype(np.int64)
+    # A quarter lie exactly on the edge at some centre of the tile (E = 0 there): the tie rule decides.
+    tie = rng.random(n) < 0.25
+    k = rng.integers(-2**18, 2**18, n)
+    i0, j0 = rng.integers(0, 4, n), rng.integers(0, 4, n)
+    oy = np.where(tie, k * dy - 256 * i0, oy)  # E = dx (oy + 256 i0) - dy (ox + 256 j0) = 0
+    ox = np.where(tie, k * dx - 256 * j0, ox)
+    keep = (np.abs(ox) <= 2**27) & (np.abs(oy) <= 2**27)
+    dx, dy, ox, oy, tie = dx[keep], dy[keep], ox[keep], oy[keep], tie[keep]
+    owns = rng.random(dx.size) < 0.5
+    as32 = lambda a: jnp.asarray(a, jnp.int32)
+    t = np.asarray(tile_threshold(as32(dx), as32(dy), as32(ox), as32(oy), jnp.asarray(owns))).astype(np.int64)
+    for i in range(4):
+        for j in range(4):
+            exact = [int(a) * (int(c) + 256 * i) - int(b) * (int(d) + 256 * j) for a, b, c, d in zip(dx, dy, oy, ox)]
+            exact = np.array([e > 0 or (e == 0 and o) for e, o in zip(exact, owns)])
+            np.testing.assert_array_equal(dx * i - dy * j > t, exact, err_msg=f"centre ({i}, {j})")
+    assert tie.sum() > 1000
