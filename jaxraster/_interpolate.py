@@ -1,11 +1,14 @@
 """interpolate(): per-vertex attributes carried to pixels through `Fragments`."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import check_faces, check_float_array
 from ._rasterize import Fragments
+from ._xla import materialized
 
 
 @eqx.filter_jit
@@ -33,9 +36,36 @@ def interpolate(
     faces = check_faces(faces)
     tid = fragments.triangle_id
     hit = tid >= 0
-    corner_values = attributes[faces[jnp.where(hit, tid, 0)]]  # (H, W, 3, C)
+    corners = faces[jnp.where(hit, tid, 0)]  # (H, W, 3) vertex indices
     bary = fragments.bary if perspective else fragments.bary_screen
-    b = bary.astype(attributes.dtype)
-    # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
-    out = b[..., 0:1] * corner_values[..., 0, :] + b[..., 1:2] * corner_values[..., 1, :] + b[..., 2:3] * corner_values[..., 2, :]
+    out = _blend(attributes, corners, bary.astype(attributes.dtype))
     return jnp.where(hit[..., None], out, 0)
+
+
+@jax.custom_jvp
+def _blend(attributes: Float[Array, "V C"], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"]):
+    """`sum_k bary[..., k] attributes[corners[..., k]]`: `(H, W, C)`."""
+    values = attributes[corners]  # (H, W, 3, C)
+    # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
+    return bary[..., 0:1] * values[..., 0, :] + bary[..., 1:2] * values[..., 1, :] + bary[..., 2:3] * values[..., 2, :]
+
+
+def _blend_jvp(primals, tangents):
+    """The same derivative, but the attribute tangents gathered one channel and corner at a time: their
+    transpose (the gradient) is then one scalar scatter-add per channel and corner, many times faster on
+    CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is."""
+    attributes, corners, bary = primals
+    d_attributes, _, d_bary = tangents
+    out = _blend(attributes, corners, bary)
+    d_out = jnp.zeros_like(out)
+    if not isinstance(d_bary, SymbolicZero):
+        values = attributes[corners]
+        d_out += sum(d_bary[..., k : k + 1] * values[..., k, :] for k in range(3))
+    if not isinstance(d_attributes, SymbolicZero):
+        columns = [sum(bary[..., k] * d_attributes[:, c][corners[..., k]] for k in range(3)) for c in range(out.shape[-1])]
+        # Channels first and in memory: the gradient's columns are contiguous and computed once.
+        d_out += jnp.moveaxis(materialized(jnp.stack(columns), corners[0, 0, 0] >= 0), 0, -1)
+    return out, d_out
+
+
+_blend.defjvp(_blend_jvp, symbolic_zeros=True)

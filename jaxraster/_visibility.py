@@ -31,9 +31,10 @@ from ._coverage import (
     row_terms,
     tile_threshold,
 )
+from ._xla import materialized
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
-_BLOCK = 2**16  # candidate fragments per block of the stream resolver
+_BLOCK = 2**17  # candidate fragments per block of the stream resolver
 _TILE = 4  # job size of the stream resolver, in pixels per side (at most 4: `tile_threshold`)
 _NONE = jnp.iinfo(jnp.int32).max
 
@@ -108,13 +109,6 @@ def _merge(zbuf, idbuf, pixel, z, s):
     return zbuf, idbuf
 
 
-def _materialized(tree, token: Int[Array, ""]):
-    """`tree`, computed once into memory (`token >= 0` always holds). XLA:CPU fuses cheap producers into
-    every consumer loop, so per-job values would be recomputed per candidate and candidates per scatter;
-    `optimization_barrier` does not survive its pipeline, a `cond` does."""
-    return jax.lax.cond(token >= 0, lambda t: t, lambda t: jax.tree.map(jnp.zeros_like, t), tree)
-
-
 def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, floor=None, reach2=None):
     """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
 
@@ -134,7 +128,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
     c0, r0, cols, rows = _pixel_boxes(edges.xa, edges.ya, resolution, margin)
     tiles_x, tiles_y = -(-cols // tile), -(-rows // tile)
-    idx, n_members = compact(members)
+    idx, n_members = compact(members & (tiles_x * tiles_y > 0))  # every member has a job
     padding = jnp.arange(num) >= n_members
     count = jnp.where(padding, 0, tiles_x[idx] * tiles_y[idx])  # jobs per member
     ends = jnp.cumsum(count)
@@ -143,19 +137,19 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
     too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * _BLOCK
     total = eqx.error_if(ends[-1], too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
     jobs = max(1, _BLOCK // tile**2)
+    # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
+    starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
     slot = jnp.arange(jobs, dtype=jnp.int32)
     step = jnp.arange(tile, dtype=jnp.int32)[None, :]
 
     def body(carry):
         first, zbuf, idbuf = carry
         # The member each job belongs to: mark the members that start inside the block, take the
-        # running maximum; slot 0 gets the member open at `first`.
-        opens = (starts > first) & (starts < first + jobs) & (count > 0)
-        mark = jnp.zeros(jobs, jnp.int32).at[jnp.where(opens, starts - first, jobs)].set(
-            jnp.arange(num, dtype=jnp.int32), mode="drop"
-        )
-        mark = mark.at[0].set(jnp.searchsorted(ends, first, side="right").astype(jnp.int32))
-        t = jnp.minimum(jax.lax.cummax(mark), num - 1)
+        # running maximum, offset by the member open at `first`.
+        open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
+        opens = jax.lax.dynamic_slice(starts, (open_at_first,), (jobs,)) - first  # > 0 for the next ones
+        mark = jnp.zeros(jobs, jnp.int32).at[jnp.where(opens > 0, opens, jobs)].set(slot, mode="drop")
+        t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
         s = idx[t]
         q = first + slot - starts[t]  # job number within its triangle
         nx = jnp.maximum(tiles_x[s], 1)
@@ -171,7 +165,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             t = tile_threshold(e.dx[:, k], e.dy[:, k], px[:, 0] - e.xa[:, k], py[:, 0] - e.ya[:, k], e.owns[:, k])
             rows_k.append(e.dx[:, k, None] * step)
             cols_k.append(t[:, None] + e.dy[:, k, None] * step)
-        rows_k, cols_k, ok_row, ok_col = _materialized((rows_k, cols_k, ok_row, ok_col), first)
+        rows_k, cols_k, ok_row, ok_col = materialized((rows_k, cols_k, ok_row, ok_col), first >= 0)
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
             inside &= rows_k[k][:, :, None] > cols_k[k][:, None, :]
@@ -196,7 +190,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             id_floor = floor[1].at[pixel].get(mode="fill", fill_value=_NONE)
             z = jnp.where((z > z_floor) | ((z == z_floor) & (sub > id_floor)), z, jnp.inf)
         # Materialized: fused into the merge's scatters, the test would be recomputed for each of them.
-        z, pixel = _materialized((z, pixel), first)
+        z, pixel = materialized((z, pixel), first >= 0)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]

@@ -103,3 +103,37 @@ def test_interpolate_rejects_bad_attributes():
         jr.interpolate(jnp.ones(4), frags, faces)
     with pytest.raises(TypeError, match="attributes"):
         jr.interpolate(jnp.ones((4, 2), jnp.int32), frags, faces)
+
+
+def test_interpolate_derivatives_equal_the_plain_formula(request):
+    """The hand-written JVP of `interpolate` (column gathers, for a fast gradient) against JAX's own
+    derivatives of `sum_k bary_k attributes[faces[tid]]_k`, forward and reverse, in float64: with
+    respect to attributes alone, positions alone, and both."""
+    request.getfixturevalue("x64")
+    pos, faces, uv, _, _ = _tilted_plane(jnp.float64)
+    attrs = jnp.concatenate([jnp.asarray(uv), jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)))], 1)
+
+    def plain(p, a):
+        fr = jr.rasterize(p, faces, resolution=RES)
+        hit = fr.triangle_id >= 0
+        corners = a[jnp.asarray(faces)[jnp.where(hit, fr.triangle_id, 0)]]
+        return jnp.where(hit[..., None], jnp.einsum("hwk,hwkc->hwc", fr.bary, corners), 0)
+
+    ours = lambda p, a: jr.interpolate(a, jr.rasterize(p, faces, resolution=RES), faces)
+    rng = np.random.default_rng(1)
+    dp, da = jnp.asarray(rng.normal(size=pos.shape)), jnp.asarray(rng.normal(size=attrs.shape))
+    cot = jnp.asarray(rng.normal(size=(*RES, 5)))
+    for fn_args, tangents in [((0, 1), (dp, da)), ((1,), (da,)), ((0,), (dp,))]:
+        def restrict(fn):
+            return lambda *x: fn(*[x[fn_args.index(i)] if i in fn_args else (pos, attrs)[i] for i in range(2)])
+
+        primals = tuple((pos, attrs)[i] for i in fn_args)
+        out, jvp = jax.jvp(restrict(ours), primals, tangents)
+        out_ref, jvp_ref = jax.jvp(restrict(plain), primals, tangents)
+        np.testing.assert_allclose(out, out_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jvp, jvp_ref, rtol=1e-10, atol=1e-10)
+        vjp = jax.vjp(restrict(ours), *primals)[1](cot)
+        vjp_ref = jax.vjp(restrict(plain), *primals)[1](cot)
+        for g, g_ref in zip(vjp, vjp_ref):
+            np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
+        assert max(float(jnp.abs(g).max()) for g in vjp) > 0
