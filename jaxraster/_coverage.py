@@ -164,9 +164,18 @@ def depth_plane(win: Float[Array, "S 3 3"]) -> Float[Array, "S 5"]:
 def plane_depth(plane: Float[Array, "*S 5"], x: Float[Array, "*S"], y: Float[Array, "*S"]) -> Float[Array, "*S"]:
     """Evaluate `depth_plane` planes at window points `(x, y)`, clamped below at 0; bitwise
     reproducible across programs (see `stable_mul`)."""
-    dz_x = stable_mul(plane[..., 1], x - plane[..., 3])
-    dz_y = stable_mul(plane[..., 2], y - plane[..., 4])
-    return jnp.maximum(plane[..., 0] + dz_x + dz_y, 0)
+    return plane_sum(plane[..., 0], plane_step(plane[..., 1], plane[..., 3], x), plane_step(plane[..., 2], plane[..., 4], y))
+
+
+def plane_step(slope: Float[Array, "*S"], origin: Float[Array, "*S"], x: Float[Array, "*S"]) -> Float[Array, "*S"]:
+    """One separable term of `plane_depth`, `slope (x - origin)`: per column (or row) of a tile, the
+    same bits as inside `plane_depth`."""
+    return stable_mul(slope, x - origin)
+
+
+def plane_sum(z0: Float[Array, "*S"], step_x: Float[Array, "*S"], step_y: Float[Array, "*S"]) -> Float[Array, "*S"]:
+    """`plane_depth` from its terms."""
+    return jnp.maximum(z0 + step_x + step_y, 0)
 
 
 def nearest_edge_point(x: tuple, y: tuple, px: Array, py: Array) -> tuple[Array, Array, Array]:

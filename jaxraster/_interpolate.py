@@ -8,7 +8,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import check_faces, check_float_array
 from ._rasterize import Fragments
-from ._xla import materialized
+from ._xla import computed_once
 
 
 @eqx.filter_jit
@@ -38,8 +38,9 @@ def interpolate(
     hit = tid >= 0
     corners = faces[jnp.where(hit, tid, 0)]  # (H, W, 3) vertex indices
     bary = fragments.bary if perspective else fragments.bary_screen
-    out = _blend(attributes, corners, bary.astype(attributes.dtype))
-    return jnp.where(hit[..., None], out, 0)
+    # Computed once into memory: fused into each consumer (a shader's slices), it would be recomputed.
+    blend = lambda a, c, b, h: jnp.where(h[..., None], _blend(a, c, b), 0)
+    return computed_once(blend, tid[0, 0] >= -1, attributes, corners, bary.astype(attributes.dtype), hit)
 
 
 @jax.custom_jvp
@@ -64,7 +65,7 @@ def _blend_jvp(primals, tangents):
     if not isinstance(d_attributes, SymbolicZero):
         columns = [sum(bary[..., k] * d_attributes[:, c][corners[..., k]] for k in range(3)) for c in range(out.shape[-1])]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
-        d_out += jnp.moveaxis(materialized(jnp.stack(columns), corners[0, 0, 0] >= 0), 0, -1)
+        d_out += jnp.moveaxis(computed_once(jnp.stack, corners[0, 0, 0] >= 0, columns), 0, -1)
     return out, d_out
 
 

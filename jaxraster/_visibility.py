@@ -28,10 +28,12 @@ from ._coverage import (
     nearest_edge_point,
     pixel_centres,
     plane_depth,
+    plane_step,
+    plane_sum,
     row_terms,
     tile_threshold,
 )
-from ._xla import materialized
+from ._xla import computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = 2**17  # candidate fragments per block of the stream resolver
@@ -142,8 +144,9 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
     slot = jnp.arange(jobs, dtype=jnp.int32)
     step = jnp.arange(tile, dtype=jnp.int32)[None, :]
 
-    def body(carry):
-        first, zbuf, idbuf = carry
+    def block_jobs(first):
+        """The jobs `first ..< first + jobs`: sub-triangle, pixel rows and columns, and the separable
+        terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`) and of the depth plane."""
         # The member each job belongs to: mark the members that start inside the block, take the
         # running maximum, offset by the member open at `first`.
         open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
@@ -158,26 +161,29 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         ok_col = (col < (c0[s] + cols[s])[:, None]) & (first + slot < total)[:, None]
         ok_row = row < (r0[s] + rows[s])[:, None]
         e = jax.tree.map(lambda a: a[s], edges)
-        px, py = SUBPIXEL * col + SUBPIXEL // 2, SUBPIXEL * row + SUBPIXEL // 2
-        # Per job: each edge's threshold and steps, `inside(i, j) = row_step[i] > col_step[j]`.
+        px0, py0 = SUBPIXEL * col[:, 0] + SUBPIXEL // 2, SUBPIXEL * row[:, 0] + SUBPIXEL // 2
         rows_k, cols_k = [], []
         for k in range(3):
-            t = tile_threshold(e.dx[:, k], e.dy[:, k], px[:, 0] - e.xa[:, k], py[:, 0] - e.ya[:, k], e.owns[:, k])
+            t = tile_threshold(e.dx[:, k], e.dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], e.owns[:, k])
             rows_k.append(e.dx[:, k, None] * step)
             cols_k.append(t[:, None] + e.dy[:, k, None] * step)
-        rows_k, cols_k, ok_row, ok_col = materialized((rows_k, cols_k, ok_row, ok_col), first >= 0)
+        plane = planes[s]
+        dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
+        dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
+        return s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row
+
+    def block_candidates(job):
+        """Flat `(z, pixel, sub-triangle)` of the block's candidates, `z = inf` where none."""
+        s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row = job
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
             inside &= rows_k[k][:, :, None] > cols_k[k][:, None, :]
-        plane = planes[s]
-        z = plane_depth(
-            plane[:, None, None, :], col.astype(plane.dtype)[:, None, :] + 0.5, row.astype(plane.dtype)[:, :, None] + 0.5
-        )
+        z = plane_sum(plane[:, 0, None, None], dz_col[:, None, :], dz_row[:, :, None])
         if reach2 is not None:  # outside: the depth of the nearest point of the triangle
-            corner = lambda a, k: a[:, k, None, None].astype(plane.dtype) / SUBPIXEL  # (jobs, 1, 1), pixels
+            corner = lambda a, k: a[s, k, None, None].astype(plane.dtype) / SUBPIXEL  # (jobs, 1, 1), pixels
             d2, qx, qy = nearest_edge_point(
-                [corner(e.xa, k) for k in range(3)], [corner(e.ya, k) for k in range(3)],
-                (px.astype(plane.dtype) / SUBPIXEL)[:, None, :], (py.astype(plane.dtype) / SUBPIXEL)[:, :, None],
+                [corner(edges.xa, k) for k in range(3)], [corner(edges.ya, k) for k in range(3)],
+                (col.astype(plane.dtype) + 0.5)[:, None, :], (row.astype(plane.dtype) + 0.5)[:, :, None],
             )
             near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
             z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
@@ -189,8 +195,14 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             z_floor = floor[0].at[pixel].get(mode="fill", fill_value=jnp.inf)
             id_floor = floor[1].at[pixel].get(mode="fill", fill_value=_NONE)
             z = jnp.where((z > z_floor) | ((z == z_floor) & (sub > id_floor)), z, jnp.inf)
-        # Materialized: fused into the merge's scatters, the test would be recomputed for each of them.
-        z, pixel = materialized((z, pixel), first >= 0)
+        return z, pixel, sub
+
+    def body(carry):
+        first, zbuf, idbuf = carry
+        # Each stage computed once into memory: fused into their consumers, per-job values would be
+        # recomputed per candidate, and candidates per scatter of the merge.
+        job = computed_once(block_jobs, first >= 0, first)
+        z, pixel, sub = computed_once(block_candidates, first >= 0, job)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
