@@ -38,26 +38,30 @@ def interpolate(
     hit = tid >= 0
     corners = faces[jnp.where(hit, tid, 0)]  # (H, W, 3) vertex indices
     bary = fragments.bary if perspective else fragments.bary_screen
-    # Computed once into memory: fused into each consumer (a shader's slices), it would be recomputed.
-    blend = lambda a, c, b, h: jnp.where(h[..., None], _blend(a, c, b), 0)
-    return computed_once(blend, tid[0, 0] >= -1, attributes, corners, bary.astype(attributes.dtype), hit)
+    return _blend(attributes, corners, bary.astype(attributes.dtype), hit)
 
 
 @jax.custom_jvp
-def _blend(attributes: Float[Array, "V C"], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"]):
-    """`sum_k bary[..., k] attributes[corners[..., k]]`: `(H, W, C)`."""
+def _blend(attributes: Float[Array, "V C"], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"], hit):
+    """`sum_k bary[..., k] attributes[corners[..., k]]` where `hit`, else 0: `(H, W, C)`. Computed once
+    into memory: fused into each of its consumers (a shader's slices, say), it would be recomputed."""
+    return computed_once(_blend_values, corners[0, 0, 0] >= 0, attributes, corners, bary, hit)
+
+
+def _blend_values(attributes, corners, bary, hit):
     values = attributes[corners]  # (H, W, 3, C)
     # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
-    return bary[..., 0:1] * values[..., 0, :] + bary[..., 1:2] * values[..., 1, :] + bary[..., 2:3] * values[..., 2, :]
+    out = bary[..., 0:1] * values[..., 0, :] + bary[..., 1:2] * values[..., 1, :] + bary[..., 2:3] * values[..., 2, :]
+    return jnp.where(hit[..., None], out, 0)
 
 
 def _blend_jvp(primals, tangents):
     """The same derivative, but the attribute tangents gathered one channel and corner at a time: their
     transpose (the gradient) is then one scalar scatter-add per channel and corner, many times faster on
     CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is."""
-    attributes, corners, bary = primals
-    d_attributes, _, d_bary = tangents
-    out = _blend(attributes, corners, bary)
+    attributes, corners, bary, hit = primals
+    d_attributes, _, d_bary, _ = tangents
+    out = _blend(attributes, corners, bary, hit)
     d_out = jnp.zeros_like(out)
     if not isinstance(d_bary, SymbolicZero):
         values = attributes[corners]
@@ -66,7 +70,7 @@ def _blend_jvp(primals, tangents):
         columns = [sum(bary[..., k] * d_attributes[:, c][corners[..., k]] for k in range(3)) for c in range(out.shape[-1])]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
         d_out += jnp.moveaxis(computed_once(jnp.stack, corners[0, 0, 0] >= 0, columns), 0, -1)
-    return out, d_out
+    return out, jnp.where(hit[..., None], d_out, 0)
 
 
 _blend.defjvp(_blend_jvp, symbolic_zeros=True)
