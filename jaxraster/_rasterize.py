@@ -49,6 +49,7 @@ class _SubTriangles(eqx.Module):
     window: Float[Array, "S 3 3"]  # float window coordinates (x_w, y_w, z_w), unsnapped
     live: Bool[Array, " S"]  # exists, nonzero snapped area, not culled, touches the viewport
     edges: Edges
+    plane: Float[Array, "S 5"]  # depth plane (`depth_plane`)
 
 
 def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Array, "*S 3"]:
@@ -81,7 +82,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         )
         # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
         facing = edges.area_sign < 0 if cull_backfaces else edges.area_sign != 0
-        return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges)
+        return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges, depth_plane(window))
 
     def clipped(_):
         clip, bary, valid = clip_triangles(tri_clip, resolution)
@@ -198,7 +199,7 @@ def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F
     if faces.shape[0] == 0:
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
-    return tri_clip, sub, depth_plane(sub.window)
+    return tri_clip, sub, sub.plane
 
 
 def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
