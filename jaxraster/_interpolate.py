@@ -45,7 +45,7 @@ def interpolate(
 def _blend(attributes: Float[Array, "V C"], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"], hit):
     """`sum_k bary[..., k] attributes[corners[..., k]]` where `hit`, else 0: `(H, W, C)`. Computed once
     into memory: fused into each of its consumers (a shader's slices, say), it would be recomputed."""
-    return computed_once(_blend_values, corners[0, 0, 0] >= 0, attributes, corners, bary, hit)
+    return computed_once(_blend_values, corners, attributes, corners, bary, hit)
 
 
 def _blend_values(attributes, corners, bary, hit):
@@ -69,7 +69,7 @@ def _blend_jvp(primals, tangents):
     if not isinstance(d_attributes, SymbolicZero):
         columns = [sum(bary[..., k] * d_attributes[:, c][corners[..., k]] for k in range(3)) for c in range(out.shape[-1])]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
-        d_out += jnp.moveaxis(computed_once(jnp.stack, corners[0, 0, 0] >= 0, columns), 0, -1)
+        d_out += jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
     return out, jnp.where(hit[..., None], d_out, 0)
 
 

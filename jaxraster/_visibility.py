@@ -7,8 +7,8 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
 - `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into 4 x 4 pixel
   jobs, enumerated as a stream and processed a fixed-size block at a time; a block is tested and
   merged into the depth and id buffers by scatter-min. Cost O(pixels + triangles + bounding-box
-  pixels), memory O(pixels + triangles + block). The stream has no capacity to overflow: a
-  `while_loop` runs as many blocks as the frame needs.
+  pixels), each block O(block), memory O(pixels + triangles + block). The stream has no capacity to
+  overflow: a `while_loop` runs as many blocks as the frame needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, sub-triangle index) over the fragments
 covering its centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower
@@ -116,8 +116,9 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
     `_BLOCK // tile^2` jobs per loop iteration. Within a job the edge functions and the depth plane are
-    separable, `E(c, r) = dx (p_y(r) - y_a) - dy (p_x(c) - x_a)`: the exact products are formed per
-    row and per column, and each candidate costs three exact comparisons and two additions.
+    separable: each edge's exact value at the job's first centre becomes an int32 threshold
+    (`tile_threshold`), the depth plane's terms are formed per row and per column, and each candidate
+    costs three int32 comparisons and two additions.
 
     With `floor` (flat depth and index buffers of a previous layer), only fragments whose key
     (depth, index) is lexicographically greater than the pixel's floor count: the next layer. With
@@ -139,6 +140,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
     too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * _BLOCK
     total = eqx.error_if(ends[-1], too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
     jobs = max(1, _BLOCK // tile**2)
+    assert tile <= 4, "tile_threshold holds for tiles of at most 4 x 4 pixels"
     # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
     starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
     slot = jnp.arange(jobs, dtype=jnp.int32)
@@ -201,8 +203,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         first, zbuf, idbuf = carry
         # Each stage computed once into memory: fused into their consumers, per-job values would be
         # recomputed per candidate, and candidates per scatter of the merge.
-        job = computed_once(block_jobs, first >= 0, first)
-        z, pixel, sub = computed_once(block_candidates, first >= 0, job)
+        job = computed_once(block_jobs, first, first)
+        z, pixel, sub = computed_once(block_candidates, first, job)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]

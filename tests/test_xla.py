@@ -1,0 +1,23 @@
+"""computed_once: the same values and derivatives as the function, whatever its key holds."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxraster._xla import computed_once
+
+
+@pytest.mark.parametrize("key", [0.0, -3.0, 2.5, np.nan, np.inf])
+def test_computed_once_is_the_function_for_any_key(key):
+    fn = lambda x, y: (jnp.sin(x) * y, x + 1)
+    x, y = jnp.linspace(-1, 1, 7), jnp.arange(7.0)
+    run = jax.jit(lambda k, x, y: computed_once(fn, k, x, y))
+    for got, want in zip(run(jnp.array([key]), x, y), fn(x, y)):
+        np.testing.assert_array_equal(got, want)
+    # Reverse and forward mode through it (the key is data, not a tangent).
+    loss = lambda k, x: jnp.sum(computed_once(fn, k, x, y)[0] ** 2)
+    g = jax.jit(jax.grad(loss, argnums=1))(jnp.array([key]), x)
+    np.testing.assert_allclose(g, 2 * jnp.sin(x) * y**2 * jnp.cos(x), rtol=1e-6)
+    _, t = jax.jvp(lambda x: computed_once(fn, jnp.array([key]), x, y)[0], (x,), (jnp.ones(7),))
+    np.testing.assert_allclose(t, jnp.cos(x) * y, rtol=1e-6)
