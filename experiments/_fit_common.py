@@ -179,9 +179,10 @@ def write_json(path: Path, data: dict) -> None:
 
 
 def arguments(doc: str, name: str, *, size: int = 256, adam_steps: int, adam_lr: float,
-              solver_tolerances: bool = True) -> argparse.ArgumentParser:
-    """The options every fit script has: `--out`, `--size`, Adam's, and (for optimistix's solvers)
-    `--rtol`, `--atol`, `--max-steps`."""
+              solver_tolerances: bool = True, starts: bool = False) -> argparse.ArgumentParser:
+    """The options every fit script has: `--out`, `--size`, Adam's, (for optimistix's solvers)
+    `--rtol`, `--atol`, `--max-steps`, and (for fits from random starts, noise-free and noisy)
+    `--starts`, `--noise`, `--seed`."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out") / name, help="output folder")
     parser.add_argument("--size", type=int, default=size, help="image height and width in pixels")
@@ -191,7 +192,17 @@ def arguments(doc: str, name: str, *, size: int = 256, adam_steps: int, adam_lr:
         parser.add_argument("--max-steps", type=int, default=200, help="step limit of LM, GN and BFGS")
     parser.add_argument("--adam-steps", type=int, default=adam_steps, help="Adam steps")
     parser.add_argument("--adam-lr", type=float, default=adam_lr, help="Adam learning rate")
+    if starts:
+        parser.add_argument("--starts", type=int, default=5, help="random starts per solver and condition")
+        parser.add_argument("--noise", type=float, default=0.02, help="standard deviation of the noisy targets' noise")
+        parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")
     return parser
+
+
+def condition_rows(results: dict) -> list[dict]:
+    """One table row per solver and condition (noise-free, noisy) of `results`."""
+    return [{"label": r["label"], "condition": c.replace("_", "-"), "compile_seconds": r["compile_seconds"], **r[c]}
+            for r in results.values() for c in ["noise_free", "noisy"]]
 
 
 def report(out: Path, summary: dict, rows: list[dict], columns: list[tuple[str, str, str]]) -> dict:

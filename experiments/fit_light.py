@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from _fit_common import arguments, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
+from _fit_common import arguments, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -276,21 +276,16 @@ def main(args) -> dict:
         "starts": [np.asarray(position_of(s)).tolist() for s in starts],
         "solvers": results, "peers": peers, "machine": machine(),
     }
-    rows = [{**r[c], "label": r["label"], "condition": c.replace("_", "-"), "compile_seconds": r["compile_seconds"]}
-            for r in results.values() for c in ["noise_free", "noisy"]]
-    rows += [{**p, "condition": "noise-free"} for p in peers.values()]
+    rows = condition_rows(results) + [{**p, "condition": "noise-free"} for p in peers.values()]
     return report(out, summary, rows, COLUMNS)
 
 
 def parse(argv=None):
-    parser = arguments(__doc__, "fit_light", adam_steps=100, adam_lr=0.05)
+    parser = arguments(__doc__, "fit_light", adam_steps=100, adam_lr=0.05, starts=True)
     parser.add_argument("--views", type=int, default=1, help="number of target images (cameras)")
-    parser.add_argument("--starts", type=int, default=5, help="random starts per solver and condition")
-    parser.add_argument("--noise", type=float, default=0.02, help="standard deviation of the noisy targets' noise")
     parser.add_argument("--fit-color", action="store_true", help="also recover the light's RGB colour")
     parser.add_argument("--peer", choices=["mitsuba"], help="also run the task with this renderer, if installed")
     parser.add_argument("--mitsuba-spp", type=int, default=4, help="Mitsuba samples per pixel")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")
     return parser.parse_args(argv)
 
 

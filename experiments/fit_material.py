@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from _fit_common import arguments, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
+from _fit_common import arguments, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -124,17 +124,11 @@ def main(args) -> dict:
         "true_material": TRUE.tolist(), "faces": int(mesh.faces.shape[0]), "setup_seconds": setup_seconds,
         "starts": [to_material(s).tolist() for s in starts], "solvers": results, "machine": machine(),
     }
-    rows = [{"label": r["label"], "condition": c.replace("_", "-"), "compile_seconds": r["compile_seconds"], **r[c]}
-            for r in results.values() for c in ["noise_free", "noisy"]]
-    return report(out, summary, rows, COLUMNS)
+    return report(out, summary, condition_rows(results), COLUMNS)
 
 
 def parse(argv=None):
-    parser = arguments(__doc__, "fit_material", adam_steps=200, adam_lr=0.05)
-    parser.add_argument("--starts", type=int, default=5, help="random starts per solver and condition")
-    parser.add_argument("--noise", type=float, default=0.02, help="standard deviation of the noisy target's noise")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")
-    return parser.parse_args(argv)
+    return arguments(__doc__, "fit_material", adam_steps=200, adam_lr=0.05, starts=True).parse_args(argv)
 
 
 if __name__ == "__main__":

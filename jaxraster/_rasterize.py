@@ -100,7 +100,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
 
 def _fragments(
-    sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, planes, resolution
+    sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, resolution
 ) -> Fragments:
     """Differentiable per-pixel barycentrics and depth of the winning (sub-)triangles.
 
@@ -136,7 +136,7 @@ def _fragments(
     screen = [safe_div(area_i, total) for area_i in area]
     vb = [[sub.bary[:, i, m][s] for m in range(3)] for i in range(3)]
     bary_screen = jnp.stack([screen[0] * vb[0][m] + screen[1] * vb[1][m] + screen[2] * vb[2][m] for m in range(3)], -1)
-    depth = plane_depth(jnp.stack([planes[:, m][s] for m in range(5)], axis=-1), xc, yc)
+    depth = plane_depth(jnp.stack([sub.plane[:, m][s] for m in range(5)], axis=-1), xc, yc)
     return Fragments(
         triangle_id=jnp.where(hit, f, -1),
         bary=jnp.where(hit[..., None], bary, 0),
@@ -189,8 +189,8 @@ def rasterize_reference(
     return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_all_pairs)
 
 
-def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F 3 4"], _SubTriangles, Array]:
-    """Checked inputs to `(tri_clip, sub-triangles, depth planes)`, the input of every resolver."""
+def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F 3 4"], _SubTriangles]:
+    """Checked inputs to `(tri_clip, sub-triangles)`, the input of every resolver."""
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
     pos_clip = finite_or_error(pos_clip, "pos_clip")
@@ -199,12 +199,12 @@ def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F
     if faces.shape[0] == 0:
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
-    return tri_clip, sub, sub.plane
+    return tri_clip, sub
 
 
 def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
     resolution = check_resolution(resolution)
-    tri_clip, sub, planes = _setup(pos_clip, faces, resolution, cull_backfaces)
-    edges, frozen = jax.lax.stop_gradient((sub.edges, planes))
+    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces)
+    edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
     sub_id = resolve(edges, frozen, sub.live, resolution)
-    return _fragments(sub_id, tri_clip, sub, planes, resolution)
+    return _fragments(sub_id, tri_clip, sub, resolution)

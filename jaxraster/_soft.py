@@ -111,14 +111,14 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
 
 @eqx.filter_jit
 def _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces) -> Layers:
-    tri_clip, sub, planes = _setup(pos_clip, faces, resolution, cull_backfaces)
-    edges, frozen = jax.lax.stop_gradient((sub.edges, planes))
+    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces)
+    edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
     reach2 = None
     if sigma is not None:
         sigma = eqx.error_if(sigma, ~(sigma > 0), "sigma must be positive (squared pixels)")
-        reach2 = jax.lax.stop_gradient(SUPPORT * sigma).astype(planes.dtype)
+        reach2 = jax.lax.stop_gradient(SUPPORT * sigma).astype(sub.plane.dtype)
     sub_ids = resolve_layers(edges, frozen, sub.live, resolution, layers, reach2)
-    frags = jax.vmap(lambda ids: _fragments(ids, tri_clip, sub, planes, resolution))(sub_ids)
+    frags = jax.vmap(lambda ids: _fragments(ids, tri_clip, sub, resolution))(sub_ids)
     if sigma is None:
         return Layers(frags, None)
     logit, frags = jax.vmap(lambda ids, f: _soft_fragment(ids, f, sub, sigma, resolution))(sub_ids, frags)
