@@ -56,6 +56,35 @@ def timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
+def compile_seconds(method, residuals: jr.ImageResiduals, y0, max_steps: int) -> float:
+    """The first solve's extra wall time over a second one's: compiling."""
+    _, first = timed(solve, method, residuals, y0, max_steps)
+    _, again = timed(solve, method, residuals, y0, max_steps)
+    return first - again
+
+
+def solve_stats(name: str, sol: optx.Solution, seconds: float) -> dict:
+    """Iterations, wall time and (for optimistix's solvers; None for Adam) convergence of one solve."""
+    return {"iterations": int(sol.stats["num_steps"]), "solve_seconds": seconds,
+            "converged": None if name == "Adam" else bool(sol.result == optx.RESULTS.successful)}
+
+
+def aggregate(runs: list[dict], errors: list[str]) -> dict:
+    """Worst case (max of the `errors`, iterations and time, min PSNR/SSIM) and medians over the starts,
+    and whether every start converged."""
+    out = {}
+    for k in [*errors, "iterations", "solve_seconds"]:
+        if runs[0].get(k) is not None:
+            values = [r[k] for r in runs]
+            out[k] = max(values)
+            out[k + "_median"] = float(np.median(values))
+    for k in ["psnr", "ssim"]:
+        out[k] = min(r[k] for r in runs)
+        out[k + "_median"] = float(np.median([r[k] for r in runs]))
+    out["converged"] = all(r.get("converged") is not False for r in runs)
+    return out
+
+
 def history(method, residuals: jr.ImageResiduals, y0, max_steps: int) -> list:
     """The iterates `[y0, y1, ...]` of the same solve, stepped by hand (optimistix's `init`/`step`)."""
     opt, least_squares = method

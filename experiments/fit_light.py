@@ -40,8 +40,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
-from _fit_common import arguments, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
+from _fit_common import aggregate, arguments, compile_seconds, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solve_stats, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -162,21 +161,6 @@ def mitsuba_peer(mesh, eye, size: int, starts: list, steps: int, lr: float, spp:
             "lr": lr, "variant": "llvm_ad_rgb", "integrator": "direct", "mitsuba": mi.__version__}
 
 
-def aggregate(runs: list[dict]) -> dict:
-    """Worst case (max error and time, min PSNR/SSIM) and medians over the starts."""
-    out = {}
-    for k in ["position_error", "color_error", "iterations", "solve_seconds"]:
-        if runs[0].get(k) is not None:
-            values = [r[k] for r in runs]
-            out[k] = max(values)
-            out[k + "_median"] = float(np.median(values))
-    for k in ["psnr", "ssim"]:
-        out[k] = min(r[k] for r in runs)
-        out[k + "_median"] = float(np.median([r[k] for r in runs]))
-    out["converged"] = all(r.get("converged") is not False for r in runs)
-    return out
-
-
 def main(args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -222,23 +206,20 @@ def main(args) -> dict:
         for condition, targets in [("noise_free", clean), ("noisy", noisy)]:
             residuals = jr.ImageResiduals(pipelines[pipeline], targets)
             if condition == "noise_free":
-                _, first = timed(solve, method, residuals, starts[0], max_steps)
-                _, again = timed(solve, method, residuals, starts[0], max_steps)
-                entry["compile_seconds"] = first - again
+                entry["compile_seconds"] = compile_seconds(method, residuals, starts[0], max_steps)
             runs = []
             for i, y0 in enumerate(starts):
                 sol, seconds = timed(solve, method, residuals, y0, max_steps)
                 position_error, color_error = errors_of(sol.value)
                 runs.append({"start": i, "position": np.asarray(position_of(sol.value)).tolist(),
                              "position_error": position_error, "color_error": color_error,
-                             "iterations": int(sol.stats["num_steps"]), "solve_seconds": seconds,
-                             "converged": None if name == "Adam" else bool(sol.result == optx.RESULTS.successful),
+                             **solve_stats(name, sol, seconds),
                              **image_metrics([r(sol.value) for r in fixed], clean)})
                 print(f"{label:>32} {condition:>10} start {i + 1}/{len(starts)}: error {position_error:.2e}, "
                       f"{runs[-1]['iterations']} iterations, {seconds:.3f} s", flush=True)
                 if condition == "noisy" and i == 0 and pipeline == "fixed":
                     save_png(out / f"fit_{k}.png", fixed[0](sol.value))
-            entry[condition] = {**aggregate(runs), "runs": runs}
+            entry[condition] = {**aggregate(runs, ["position_error", "color_error"]), "runs": runs}
             if pipeline == "fixed":
                 ys = history(method, residuals, starts[0], max_steps)
                 histories.setdefault(condition, {})[label] = [errors_of(y)[0] for y in ys]
@@ -256,7 +237,7 @@ def main(args) -> dict:
             save_png(out / "mitsuba_target.png", peer.pop("target"))
             runs = peer.pop("runs")
             peers["mitsuba"] = {**peer, "label": f"Mitsuba 3 Adam (peer, spp {args.mitsuba_spp})",
-                                "condition": "noise_free", **aggregate(runs),
+                                "condition": "noise_free", **aggregate(runs, ["position_error", "color_error"]),
                                 "compile_seconds": float(np.median([r["compile_seconds"] for r in runs])),
                                 "iterations": args.adam_steps, "runs": runs}
             histories["noise_free"][peers["mitsuba"]["label"]] = runs[0]["errors"]

@@ -25,8 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
-from _fit_common import arguments, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solver, timed
+from _fit_common import aggregate, arguments, compile_seconds, condition_rows, history, image_metrics, machine, plot, report, save_png, snake, solve, solve_stats, solver, timed
 
 import jaxraster as jr
 from jaxraster._assets import creature
@@ -89,28 +88,18 @@ def main(args) -> dict:
         for condition, target in [("noise_free", clean), ("noisy", noisy)]:
             residuals = jr.ImageResiduals(image, target)
             if condition == "noise_free":
-                _, first = timed(solve, method, residuals, starts[0], max_steps)
-                _, again = timed(solve, method, residuals, starts[0], max_steps)
-                entry["compile_seconds"] = first - again
+                entry["compile_seconds"] = compile_seconds(method, residuals, starts[0], max_steps)
             runs = []
             for i, y0 in enumerate(starts):
                 sol, seconds = timed(solve, method, residuals, y0, max_steps)
                 runs.append({"start": i, "material": to_material(sol.value).tolist(), "parameter_error": error_of(sol.value),
-                             "iterations": int(sol.stats["num_steps"]), "solve_seconds": seconds,
-                             "converged": None if name == "Adam" else bool(sol.result == optx.RESULTS.successful),
+                             **solve_stats(name, sol, seconds),
                              **image_metrics([image(sol.value)], [clean])})
                 print(f"{name:>20} {condition:>10} start {i + 1}/{len(starts)}: error {runs[-1]['parameter_error']:.2e}, "
                       f"{runs[-1]['iterations']} iterations, {seconds:.3f} s", flush=True)
                 if condition == "noisy" and i == 0:
                     save_png(out / f"fit_{snake(name)}.png", image(sol.value))
-            stats = {}
-            for k in ["parameter_error", "iterations", "solve_seconds"]:
-                stats[k] = max(r[k] for r in runs)
-                stats[k + "_median"] = float(np.median([r[k] for r in runs]))
-            for k in ["psnr", "ssim"]:
-                stats[k] = min(r[k] for r in runs)
-            stats["converged"] = all(r["converged"] is not False for r in runs)
-            entry[condition] = {**stats, "runs": runs}
+            entry[condition] = {**aggregate(runs, ["parameter_error"]), "runs": runs}
         curves[name] = [error_of(y) for y in history(method, jr.ImageResiduals(image, clean), starts[0], max_steps)]
         results[snake(name)] = {**entry, **{k: v for k, v in entry["noise_free"].items() if k != "runs"}}
 
