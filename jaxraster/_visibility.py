@@ -166,9 +166,9 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         px0, py0 = SUBPIXEL * col[:, 0] + SUBPIXEL // 2, SUBPIXEL * row[:, 0] + SUBPIXEL // 2
         rows_k, cols_k = [], []
         for k in range(3):
-            t = tile_threshold(e.dx[:, k], e.dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], e.owns[:, k])
+            threshold = tile_threshold(e.dx[:, k], e.dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], e.owns[:, k])
             rows_k.append(e.dx[:, k, None] * step)
-            cols_k.append(t[:, None] + e.dy[:, k, None] * step)
+            cols_k.append(threshold[:, None] + e.dy[:, k, None] * step)
         plane = planes[s]
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
