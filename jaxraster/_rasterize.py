@@ -42,7 +42,9 @@ class Fragments(eqx.Module):
 
 
 class _SubTriangles(eqx.Module):
-    """Clipped fan triangles, flattened to `S = 6 F`; sub-triangle `s` belongs to triangle `s // 6`."""
+    """Clipped fan triangles, slot-major: `S = 6 F` rows, sub-triangle `s` is fan triangle `s // F` of
+    triangle `s % F`. Without clipping rows `F..<S` are dead, and rows `0..<F` are the
+    input triangles in order; ties between sub-triangles go to the lower `(triangle, fan slot)`."""
 
     clip: Float[Array, "S 3 4"]  # clip-space vertices
     bary: Float[Array, "S 3 3"]  # vertex barycentrics w.r.t. the original triangle
@@ -85,12 +87,12 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges, depth_plane(window))
 
     def clipped(_):
-        clip, bary, valid = clip_triangles(tri_clip, resolution)
+        clip, bary, valid = (jnp.swapaxes(a, 0, 1) for a in clip_triangles(tri_clip, resolution))  # slot-major
         return setup(clip.reshape(-1, 3, 4), bary.reshape(-1, 3, 3), valid.reshape(-1))
 
     def unclipped(first):  # clipped()'s live rows, bit for bit; fan triangles 1 to 5 are dead
-        dead = lambda a: jnp.zeros((num, MAX_SUB - 1, *a.shape[1:]), a.dtype)
-        return jax.tree.map(lambda a: jnp.concatenate([a[:, None], dead(a)], 1).reshape(-1, *a.shape[1:]), first)
+        dead = lambda a: jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)
+        return jax.tree.map(lambda a: jnp.concatenate([a, dead(a)]), first)
 
     # Set up once per triangle in the common case, not 6 times. (As an operand of `cond`, `first` is
     # computed before the padding: fused into it, it would be computed element by element, far slower.)
@@ -111,7 +113,7 @@ def _fragments(
     h, w = resolution
     hit = sub_id >= 0
     s = jnp.where(hit, sub_id, 0)
-    f = s // MAX_SUB
+    f = s % tri_clip.shape[0]
     xc, yc = pixel_centres(resolution, tri_clip.dtype)
     xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
@@ -206,5 +208,5 @@ def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragment
     resolution = check_resolution(resolution)
     tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces)
     edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
-    sub_id = resolve(edges, frozen, sub.live, resolution)
+    sub_id = resolve(edges, frozen, sub.live, resolution, MAX_SUB)
     return _fragments(sub_id, tri_clip, sub, resolution)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import check_resolution
+from ._clip import MAX_SUB
 from ._coverage import SUBPIXEL, inside_edge, mul_exact, nearest_edge_point, pixel_centres
 from ._rasterize import Fragments, _fragments, _setup, _SubTriangles
 from ._safe import safe_div
@@ -117,7 +118,7 @@ def _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces
     if sigma is not None:
         sigma = eqx.error_if(sigma, ~(sigma > 0), "sigma must be positive (squared pixels)")
         reach2 = jax.lax.stop_gradient(SUPPORT * sigma).astype(sub.plane.dtype)
-    sub_ids = resolve_layers(edges, frozen, sub.live, resolution, layers, reach2)
+    sub_ids = resolve_layers(edges, frozen, sub.live, resolution, MAX_SUB, layers, reach2)
     frags = jax.vmap(lambda ids: _fragments(ids, tri_clip, sub, resolution))(sub_ids)
     if sigma is None:
         return Layers(frags, None)

@@ -10,9 +10,11 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
   pixels), each block O(block), memory O(pixels + triangles + block). The stream has no capacity to
   overflow: a `while_loop` runs as many blocks as the frame needs.
 
-The winner of a pixel is the lexicographic minimum of (depth, sub-triangle index) over the fragments
-covering its centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower
-index, independent of the order in which fragments are visited.
+The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
+centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank,
+independent of the order in which fragments are visited. Sub-triangles come slot-major, `slots` fan
+triangles per triangle (sub-triangle `s` is slot `s // T` of triangle `s % T`, `T = S / slots`), and the
+rank orders them by triangle, then slot: `rank(s) = (s % T) slots + s // T`.
 """
 
 import equinox as eqx
@@ -36,7 +38,7 @@ from ._coverage import (
 from ._xla import computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
-_BLOCK = 2**17  # candidate fragments per block of the stream resolver
+_BLOCK = (2**17, 2**19)  # candidate fragments per block of the stream resolver: H W, clipped to this
 _TILE = 4  # job size of the stream resolver, in pixels per side (at most 4: `tile_threshold`)
 _NONE = jnp.iinfo(jnp.int32).max
 
@@ -49,12 +51,35 @@ def compact(mask: Bool[Array, " S"]) -> tuple[Int[Array, " S"], Int[Array, ""]]:
     return idx, pos[-1] + 1
 
 
-def resolve_all_pairs(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution):
+def _rank(s: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
+    """Tie rank of sub-triangles `s >= 0` (module docstring)."""
+    tris = jnp.asarray(tris, s.dtype)
+    return jax.lax.rem(s, tris) * slots + jax.lax.div(s, tris)  # truncating: s >= 0
+
+
+def _unrank(rank: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
+    """The sub-triangles of tie ranks `rank >= 0`: `_rank`'s inverse."""
+    slots = jnp.asarray(slots, rank.dtype)
+    return jax.lax.rem(rank, slots) * tris + jax.lax.div(rank, slots)
+
+
+def _divmod(q: Int[Array, "*N"], n: Int[Array, "*N"]) -> tuple[Int[Array, "*N"], Int[Array, "*N"]]:
+    """`(q // n, q % n)` for `0 <= q <= 2^24` and `n >= 1`, by one float32 division (within 1 of the
+    quotient) and a correction: integer division is many times slower on CPU."""
+    d = (q.astype(jnp.float32) / n.astype(jnp.float32)).astype(jnp.int32)
+    r = q - d * n
+    d = d - (r < 0) + (r >= n)
+    return d, q - d * n
+
+
+def resolve_all_pairs(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):
     """Reference resolver: `(H, W)` int32 winning sub-triangle per pixel, `-1` where none."""
     h, w = resolution
     num = live.shape[0]
+    tris = num // slots
     chunk = max(1, min(num, _CHUNK_ELEMENTS // (h * w)))
-    order, n_live = compact(live)
+    ranks, n_live = compact(live.reshape(slots, tris).T.reshape(-1))  # live sub-triangles in rank order
+    order = _unrank(ranks, tris, slots)
     order = jnp.concatenate([order, jnp.zeros(-num % chunk, jnp.int32)])
     rows, cols = jnp.arange(h, dtype=jnp.int32), jnp.arange(w, dtype=jnp.int32)
     xc, yc = pixel_centres(resolution, planes.dtype)
@@ -73,9 +98,9 @@ def resolve_all_pairs(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Arra
                 e.owns[:, k, None, None],
             )
         z = jnp.where(inside, plane_depth(planes[idx][:, None, None, :], xc[None], yc[None]), jnp.inf)
-        k = jnp.argmin(z, axis=0)  # first minimum: the lowest index within the chunk
+        k = jnp.argmin(z, axis=0)  # first minimum: the lowest rank within the chunk
         z_min = jnp.take_along_axis(z, k[None], axis=0)[0]
-        nearer = z_min < best_z  # chunks come in index order: a tie keeps the earlier, lower index
+        nearer = z_min < best_z  # chunks come in rank order: a tie keeps the earlier, lower rank
         return start + chunk, jnp.where(nearer, z_min, best_z), jnp.where(nearer, idx[k], best_id)
 
     init = (jnp.int32(0), jnp.ones((h, w), planes.dtype), jnp.full((h, w), -1, jnp.int32))
@@ -96,32 +121,32 @@ def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution, margin=
     return c0, r0, jnp.maximum(c1 - c0 + 1, 0), jnp.maximum(r1 - r0 + 1, 0)
 
 
-def _merge(zbuf, idbuf, pixel, z, s):
-    """Merge candidate fragments (flat `pixel`, depth `z`, sub-triangle `s`; `z = inf` for none)
-    into the buffers: lexicographic minimum of (depth, index) per pixel, whatever the visiting order."""
+def _merge(zbuf, idbuf, pixel, z, rank):
+    """Merge candidate fragments (flat `pixel`, `H W` for none; depth `z`; sub-triangle tie `rank`)
+    into the buffers: lexicographic minimum of (depth, rank) per pixel, whatever the visiting order."""
     oob = zbuf.shape[0]
-    pixel = jnp.where(z < 1, pixel, oob)  # only strictly nearer than the cleared buffer counts
-    before = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
-    zbuf = zbuf.at[pixel].min(z, mode="drop")
-    after = zbuf.at[pixel].get(mode="fill", fill_value=jnp.inf)
+    nearer = zbuf.at[pixel].min(z, mode="drop")
+    after = nearer.at[pixel].get(mode="fill", fill_value=jnp.inf)
     # A pixel whose depth improved forgets its old id; then the fragments at the new minimum depth
-    # (including ties with the fragment stored before) keep the lowest index.
-    idbuf = idbuf.at[jnp.where(after < before, pixel, oob)].set(_NONE, mode="drop")
-    idbuf = idbuf.at[jnp.where(z == after, pixel, oob)].min(s, mode="drop")
-    return zbuf, idbuf
+    # (including ties with the fragment stored before) keep the lowest rank.
+    idbuf = jnp.where(nearer < zbuf, _NONE, idbuf)
+    idbuf = idbuf.at[jnp.where(z == after, pixel, oob)].min(rank, mode="drop")
+    return nearer, idbuf
 
 
-def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, floor=None, reach2=None):
-    """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs.
+def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, slots, floor=None, reach2=None):
+    """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs, into
+    the flat depth and rank buffers `state`.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
-    `_BLOCK // tile^2` jobs per loop iteration. Within a job the edge functions and the depth plane are
+    `block // tile^2` jobs per loop iteration (`block`: `H W` clipped to `_BLOCK`, as merging a block
+    costs O(block + H W)). Within a job the edge functions and the depth plane are
     separable: each edge's exact value at the job's first centre becomes an int32 threshold
     (`tile_threshold`), the depth plane's terms are formed per row and per column, and each candidate
     costs three int32 comparisons and two additions.
 
-    With `floor` (flat depth and index buffers of a previous layer), only fragments whose key
-    (depth, index) is lexicographically greater than the pixel's floor count: the next layer. With
+    With `floor` (flat depth and rank buffers of a previous layer), only fragments whose key
+    (depth, rank) is lexicographically greater than the pixel's floor count: the next layer. With
     `reach2` (squared pixels), a fragment is also produced at centres outside the triangle within
     `sqrt(reach2)` of one of its edges (soft coverage's support), with the depth of the triangle's
     point nearest to the centre.
@@ -137,9 +162,10 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
     ends = jnp.cumsum(count)
     starts = ends - count
     # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
-    too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * _BLOCK
+    block = min(max(h * w, _BLOCK[0]), _BLOCK[1])
+    too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * block
     total = eqx.error_if(ends[-1], too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
-    jobs = max(1, _BLOCK // tile**2)
+    jobs = max(1, block // tile**2)
     assert tile <= 4, "tile_threshold holds for tiles of at most 4 x 4 pixels"
     # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
     starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
@@ -157,9 +183,9 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
         s = idx[t]
         q = first + slot - starts[t]  # job number within its triangle
-        nx = jnp.maximum(tiles_x[s], 1)
-        col = (c0[s] + tile * (q % nx))[:, None] + step  # (jobs, tile)
-        row = (r0[s] + tile * (q // nx))[:, None] + step
+        tile_row, tile_col = _divmod(q, jnp.maximum(tiles_x[s], 1))
+        col = (c0[s] + tile * tile_col)[:, None] + step  # (jobs, tile)
+        row = (r0[s] + tile * tile_row)[:, None] + step
         ok_col = (col < (c0[s] + cols[s])[:, None]) & (first + slot < total)[:, None]
         ok_row = row < (r0[s] + rows[s])[:, None]
         e = jax.tree.map(lambda a: a[s], edges)
@@ -175,7 +201,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
         return s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row
 
     def block_candidates(job):
-        """Flat `(z, pixel, sub-triangle)` of the block's candidates, `z = inf` where none."""
+        """Flat `(z, pixel, rank)` of the block's candidates, `pixel = H W` where none (outside, not
+        nearer than the cleared buffer, or not behind the floor); `rank` per job."""
         s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row = job
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
@@ -190,27 +217,28 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, fl
             near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
             z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
             inside |= near
-        z = jnp.where(inside, z, jnp.inf).reshape(-1)
+        z = z.reshape(-1)
         pixel = (row[:, :, None] * w + col[:, None, :]).reshape(-1)
-        sub = jnp.broadcast_to(s[:, None, None], inside.shape).reshape(-1)
+        rank = _rank(s, num // slots, slots)
+        keep = inside.reshape(-1) & (z < 1)  # strictly nearer than the cleared buffer
         if floor is not None:
-            z_floor = floor[0].at[pixel].get(mode="fill", fill_value=jnp.inf)
-            id_floor = floor[1].at[pixel].get(mode="fill", fill_value=_NONE)
-            z = jnp.where((z > z_floor) | ((z == z_floor) & (sub > id_floor)), z, jnp.inf)
-        return z, pixel, sub
+            z_floor = floor[0][pixel]
+            rank_floor = floor[1][pixel]
+            keep &= (z > z_floor) | ((z == z_floor) & (jnp.repeat(rank, tile * tile) > rank_floor))
+        return z, jnp.where(keep, pixel, h * w), rank
 
     def body(carry):
         first, zbuf, idbuf = carry
         # Each stage computed once into memory: fused into their consumers, per-job values would be
         # recomputed per candidate, and candidates per scatter of the merge.
         job = computed_once(block_jobs, first, first)
-        z, pixel, sub = computed_once(block_candidates, first, job)
-        return (first + jobs, *_merge(zbuf, idbuf, pixel, z, sub))
+        z, pixel, rank = computed_once(block_candidates, first, job)
+        return (first + jobs, *_merge(zbuf, idbuf, pixel, z, jnp.repeat(rank, tile * tile)))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
 
 
-def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution):
+def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):
     """Stream resolver: `(H, W)` int32 winning sub-triangle per pixel, `-1` where none.
 
     Every live sub-triangle's pixel bounding box is cut into `_TILE x _TILE` jobs. (Several job sizes,
@@ -219,15 +247,16 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     """
     h, w = resolution
     state = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
-    _, idbuf = _merge_tiles(state, live, _TILE, edges, planes, resolution)
-    return jnp.where(idbuf == _NONE, -1, idbuf).reshape(h, w)
+    _, ranks = _merge_tiles(state, live, _TILE, edges, planes, resolution, slots)
+    return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(h, w)
 
 
 def resolve_layers(
-    edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, layers: int, reach2=None
+    edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int, layers: int,
+    reach2=None,
 ) -> Int[Array, "K H W"]:
-    """Depth peeling: `(K, H, W)` int32, the `K = layers` nearest fragments of every pixel in order of
-    (depth, index), `-1` past the last. Layer 0 is `resolve_stream`'s result, bit for bit.
+    """Depth peeling: `(K, H, W)` int32, the sub-triangles of the `K = layers` nearest fragments of every
+    pixel in order of (depth, rank), `-1` past the last. Layer 0 is `resolve_stream`'s result, bit for bit.
 
     Layer k is a stream pass that keeps only fragments behind layer k - 1's key; passes stop as soon as
     one finds nothing. With `reach2`, fragments include soft coverage's support (`_merge_tiles`).
@@ -239,11 +268,11 @@ def resolve_layers(
         floor, more = carry
         z, ids = jax.lax.cond(
             more,
-            lambda: _merge_tiles(fresh, live, _TILE, edges, planes, resolution, floor, reach2),
+            lambda: _merge_tiles(fresh, live, _TILE, edges, planes, resolution, slots, floor, reach2),
             lambda: fresh,
         )
         return ((z, ids), jnp.any(ids != _NONE)), ids
 
     start = (jnp.full(h * w, -jnp.inf, planes.dtype), jnp.full(h * w, -1, jnp.int32))
-    _, ids = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
-    return jnp.where(ids == _NONE, -1, ids).reshape(layers, h, w)
+    _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
+    return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)

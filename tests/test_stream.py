@@ -70,7 +70,7 @@ def test_full_screen_and_clipped():
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [7, 8, 9]])
     _assert_same(pos, faces, (192, 256))
     n_candidates = 192 * 256 * 3
-    assert n_candidates > _BLOCK  # the stream runs several blocks
+    assert n_candidates > _BLOCK[0]  # the stream runs several blocks (of 2^17 candidates at this size)
 
 
 def test_vmap_stream():
