@@ -71,9 +71,12 @@ def run_one(kind: str, size: int, repeats: int) -> dict:
         pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
         frags = jr.rasterize(pos_clip, faces, resolution=resolution)
         attrs = jr.interpolate(jnp.concatenate([normals, positions, colors], 1), frags, faces)
-        to_light = jr.safe_normalize(light - attrs[..., 3:6])
-        diffuse = jnp.clip(jnp.sum(jr.safe_normalize(attrs[..., :3]) * to_light, -1, keepdims=True), 0, 1)
-        return attrs[..., 6:] * (0.1 + 0.9 * diffuse)
+        n, to_light = jr.safe_normalize(attrs[..., :3]), jr.safe_normalize(light - attrs[..., 3:6])
+        # Written out: XLA on CPU reduces over a size-3 last axis (and, in the gradient, transposes a
+        # broadcast along it) many times slower than it adds three terms (README, "Performance notes").
+        cosine = n[..., 0:1] * to_light[..., 0:1] + n[..., 1:2] * to_light[..., 1:2] + n[..., 2:3] * to_light[..., 2:3]
+        diffuse = 0.1 + 0.9 * jnp.clip(cosine, 0, 1)
+        return attrs[..., 6:] * jnp.concatenate([diffuse] * 3, axis=-1)
 
     target = jnp.zeros((size, size, 3))
     forward = jax.jit(shade)

@@ -41,10 +41,35 @@ def safe_normalize(v: Float[ArrayLike, "... D"]) -> Float[Array, "... D"]:
     `(I - u u^T) / |v|` is finite. Where `|v|^2` overflows to inf (`|v|` above about 1.8e19 in float32)
     the result is 0 too, with finite (zero) gradient.
     """
-    v = jnp.asarray(v)
-    n2 = sum(v[..., i : i + 1] * v[..., i : i + 1] for i in range(v.shape[-1]))  # written out: fast on CPU
-    ok = n2 > tiny(v.dtype)
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1)), 0)
+    return _normalize(jnp.asarray(v))
+
+
+def _sum_last(x: Float[Array, "... D"]) -> Float[Array, "... 1"]:
+    """Sum over the last axis, written out: XLA on CPU reduces over a short last axis many times slower."""
+    return sum(x[..., i : i + 1] for i in range(x.shape[-1]))
+
+
+def _inverse_norm(v: Float[Array, "... D"]) -> Float[Array, "... 1"]:
+    """`1 / |v|` where `|v|^2` is a finite normal number, else 0."""
+    n2 = _sum_last(v * v)
+    ok = (n2 > tiny(v.dtype)) & (n2 < jnp.inf)
+    return jnp.where(ok, 1 / jnp.sqrt(jnp.where(ok, n2, 1)), 0)
+
+
+@jax.custom_jvp
+def _normalize(v: Float[Array, "... D"]) -> Float[Array, "... D"]:
+    return v * _inverse_norm(v)
+
+
+@_normalize.defjvp
+def _normalize_jvp(primals, tangents):
+    """`du = (dv - u <u, dv>) / |v|`. The inner product is spread over the last axis by concatenation,
+    not broadcast: the transpose of a broadcast (in the gradient) is a slow reduction over that axis."""
+    (v,), (dv,) = primals, tangents
+    inv = _inverse_norm(v)
+    u = v * inv
+    along = _sum_last(u * dv)
+    return u, (dv - u * jnp.concatenate([along] * v.shape[-1], axis=-1)) * inv
 
 
 def _split(x: Float[Array, "*S"]) -> tuple[Float[Array, "*S"], Float[Array, "*S"]]:

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 import jaxraster as jr
+from jaxraster._clip import clip_triangles
+from jaxraster._rasterize import rasterize_reference
 from reference import ray_cast, scanline_masks, stable_ray_cast
 
 RES = (40, 56)
@@ -72,6 +74,23 @@ def test_exact_depth_tie_goes_to_lower_id(first):
     assert set(np.unique(ids)) == {-1, 0}
     again = np.asarray(jr.rasterize(pos, faces, resolution=RES).triangle_id)
     np.testing.assert_array_equal(ids, again)
+
+
+def test_tie_with_a_clipped_fan_triangle_goes_to_lower_id():
+    """Triangle 0 crosses the near plane and is cut into two fan triangles; triangle 1 is exactly its
+    second one (the same clip-space bits, so the same depth plane). Where they coincide the tie goes to
+    triangle 0, although its second fan triangle comes after triangle 1's in memory."""
+    tri = np.array([[-0.6, -0.5, -3.0, 1.0], [0.7, -0.4, 0.5, 1.0], [0.0, 0.8, 0.2, 1.0]], np.float32)
+    sub_clip, _, valid = clip_triangles(jnp.asarray(tri[None]), RES)
+    assert np.asarray(valid)[0].tolist() == [True, True, False, False, False, False]
+    second = np.asarray(sub_clip)[0, 1]
+    pos = np.concatenate([tri, second])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    alone = np.asarray(jr.rasterize(second, np.array([[0, 1, 2]]), resolution=RES).triangle_id) == 0
+    assert alone.sum() > 50
+    for raster in (jr.rasterize, rasterize_reference):
+        ids = np.asarray(raster(pos, faces, resolution=RES).triangle_id)
+        assert (ids[alone] == 0).all()
 
 
 def test_depth_buffer_cleared_to_one_strictly_nearer():
