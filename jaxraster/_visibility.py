@@ -64,11 +64,10 @@ def _unrank(rank: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
 
 
 def _divmod(q: Int[Array, "*N"], n: Int[Array, "*N"]) -> tuple[Int[Array, "*N"], Int[Array, "*N"]]:
-    """`(q // n, q % n)` for `0 <= q <= 2^24` and `n >= 1`, by one float32 division (within 1 of the
-    quotient) and a correction: integer division is many times slower on CPU."""
+    """`(q // n, q % n)` for `0 <= q <= 2^24` and `n >= 1` by one float32 division, truncated: integer
+    division is many times slower on CPU. Exact: `q` and `n` are exact in float32, and the quotient's
+    rounding error (at most `q/n 2^-24 <= 1/n`) never reaches the next integer, `1/n` or more away."""
     d = (q.astype(jnp.float32) / n.astype(jnp.float32)).astype(jnp.int32)
-    r = q - d * n
-    d = d - (r < 0) + (r >= n)
     return d, q - d * n
 
 
@@ -183,6 +182,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
         s = idx[t]
         q = first + slot - starts[t]  # job number within its triangle
+        # q <= 2^24 on every job in the frame (boxes are clipped to the viewport); padding jobs past
+        # the end may exceed it, and are masked by `ok_col`.
         tile_row, tile_col = _divmod(q, jnp.maximum(tiles_x[s], 1))
         col = (c0[s] + tile * tile_col)[:, None] + step  # (jobs, tile)
         row = (r0[s] + tile * tile_row)[:, None] + step

@@ -8,7 +8,7 @@ import trimesh
 
 import jaxraster as jr
 from jaxraster._rasterize import rasterize_reference
-from jaxraster._visibility import _BLOCK
+from jaxraster._visibility import _BLOCK, _divmod
 
 
 def _assert_same(pos, faces, resolution, **kw):
@@ -86,3 +86,18 @@ def test_vmap_stream():
 def test_float64_stream(x64):
     pos, faces = _random_soup(3, 200, 1.2, 0.2)
     _assert_same(jnp.asarray(pos, jnp.float64), faces, (37, 50))
+
+
+def test_divmod_matches_integer_division():
+    """The stream's float division with correction equals floor division on its whole domain's edges
+    (quotients next to integers, both bounds) and on random pairs."""
+    rng = np.random.default_rng(3)
+    n = np.concatenate([rng.integers(1, 4097, 20000), np.arange(1, 4097), np.full(64, 4096), [1, 3, 7]])
+    q = np.concatenate([rng.integers(0, 2**24 + 1, 20000), np.arange(1, 4097) * 4095 - 1,
+                        2**24 - np.arange(64), [2**24, 2**24, 2**24]])
+    edges = rng.integers(0, 2**24 // 4096, n.size)  # exact multiples and their neighbours
+    q = np.concatenate([q, np.clip(edges * n + rng.integers(-1, 2, n.size), 0, 2**24)])
+    n = np.concatenate([n, n])
+    d, r = jax.jit(_divmod)(jnp.asarray(q, jnp.int32), jnp.asarray(n, jnp.int32))
+    np.testing.assert_array_equal(np.asarray(d), q // n)
+    np.testing.assert_array_equal(np.asarray(r), q % n)
