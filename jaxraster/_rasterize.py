@@ -23,6 +23,7 @@ from ._clip import MAX_SUB, clip_triangles, needs_clipping
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream
+from ._xla import computed_once
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -71,7 +72,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     tri_clip = jax.lax.optimization_barrier(tri_clip)
 
     def setup(clip, bary, valid):  # any number of rows
-        window = _window(clip, resolution)
+        window = computed_once(lambda c: _window(c, resolution), clip, clip)
         ndc_x = safe_div(clip[..., 0], clip[..., 3])
         ndc_y = safe_div(clip[..., 1], clip[..., 3])
         x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
@@ -101,6 +102,17 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     return jax.lax.cond(needs_clipping(tri_clip, resolution), clipped, unclipped, first)
 
 
+def _cofactors(tri_clip: Float[Array, "F 3 4"]) -> list[tuple[Array, Array, Array]]:
+    """`(a_i, b_i, c_i)`, `(F,)` each, for `i = 0, 1, 2`: the cofactors of `_fragments`."""
+    x, y, ww = tri_clip[:, :, 0], tri_clip[:, :, 1], tri_clip[:, :, 3]
+    out = []
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        out.append((y[:, j] * ww[:, k] - y[:, k] * ww[:, j], x[:, k] * ww[:, j] - x[:, j] * ww[:, k],
+                    x[:, j] * y[:, k] - x[:, k] * y[:, j]))
+    return out
+
+
 def _fragments(
     sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, resolution
 ) -> Fragments:
@@ -119,14 +131,9 @@ def _fragments(
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
     # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
-    x, y, ww = tri[:, :, 0], tri[:, :, 1], tri[:, :, 3]
-    lam = []
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        a = y[:, j] * ww[:, k] - y[:, k] * ww[:, j]
-        b = x[:, k] * ww[:, j] - x[:, j] * ww[:, k]
-        c = x[:, j] * y[:, k] - x[:, k] * y[:, j]
-        lam.append(xn * a[f] + yn * b[f] + c[f])
+    # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
+    cofactors = computed_once(_cofactors, sub_id, tri)
+    lam = [xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]
     total = lam[0] + lam[1] + lam[2]
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
