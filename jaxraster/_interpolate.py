@@ -66,8 +66,11 @@ def _blend_jvp(primals, tangents):
     if not isinstance(d_bary, SymbolicZero):
         values = attributes[corners]
         d_out += sum(d_bary[..., k : k + 1] * values[..., k, :] for k in range(3))
-    if not isinstance(d_attributes, SymbolicZero):
-        columns = [sum(bary[..., k] * d_attributes[:, c][corners[..., k]] for k in range(3)) for c in range(out.shape[-1])]
+    if not isinstance(d_attributes, SymbolicZero) and out.shape[-1] > 0:
+        # Split, not sliced: the gradient then concatenates the channels' scatters, and XLA drops those of
+        # channels nobody differentiates (sliced, it sums padded columns and computes them all).
+        channels = jnp.split(d_attributes, out.shape[-1], axis=1)
+        columns = [sum(bary[..., k] * channel[:, 0][corners[..., k]] for k in range(3)) for channel in channels]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
         d_out += jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
     return out, jnp.where(hit[..., None], d_out, 0)

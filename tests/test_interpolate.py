@@ -137,3 +137,27 @@ def test_interpolate_derivatives_equal_the_plain_formula(request):
         for g, g_ref in zip(vjp, vjp_ref):
             np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
         assert max(float(jnp.abs(g).max()) for g in vjp) > 0
+
+
+def test_interpolate_gradient_of_some_channels_and_of_none(request):
+    """Differentiating only some channels (the rest constants, so XLA drops their scatters) gives the
+    plain formula's gradient; zero channels give empty values and gradients."""
+    request.getfixturevalue("x64")
+    pos, faces, uv, _, _ = _tilted_plane(jnp.float64)
+    fr = jr.rasterize(pos, faces, resolution=RES)
+    hit = fr.triangle_id >= 0
+    corners = jnp.asarray(faces)[jnp.where(hit, fr.triangle_id, 0)]
+    rng = np.random.default_rng(2)
+    fixed, colors = jnp.asarray(rng.normal(size=(4, 4))), jnp.asarray(rng.normal(size=(4, 3)))
+    weight = jnp.asarray(rng.normal(size=(*RES, 7)))
+
+    def loss(c, interp):
+        return jnp.sum(jnp.sin(interp(jnp.concatenate([fixed, c], 1))) * weight)
+
+    ours = jax.jit(jax.grad(lambda c: loss(c, lambda a: jr.interpolate(a, fr, faces))))(colors)
+    plain = jax.grad(lambda c: loss(c, lambda a: jnp.where(hit[..., None], jnp.einsum("hwk,hwkc->hwc", fr.bary, a[corners]), 0)))(colors)
+    np.testing.assert_allclose(ours, plain, rtol=1e-10, atol=1e-10)
+    assert float(jnp.abs(ours).max()) > 0
+    empty = jnp.zeros((4, 0))
+    assert jr.interpolate(empty, fr, faces).shape == (*RES, 0)
+    assert jax.grad(lambda a: jnp.sum(jr.interpolate(a, fr, faces)))(empty).shape == (4, 0)
