@@ -78,30 +78,35 @@ def needs_clipping(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int])
     return jnp.any(outside)
 
 
-def clip_triangles(
-    tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]
-) -> tuple[Float[Array, "F 6 3 4"], Float[Array, "F 6 3 3"], Bool[Array, "F 6"]]:
-    """Clip triangles to the near plane and the guard band and split the polygons into fans.
+def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:
+    """Clip triangles to the near plane and the guard band.
 
     **Arguments:**
 
     - `tri_clip`: `(F, 3, 4)` clip-space vertices of each triangle.
     - `resolution`: `(H, W)`, which sets the guard band in NDC.
 
-    **Returns:** `(sub_clip, sub_bary, sub_valid)`: `(F, 6, 3, 4)` clip-space vertices of the fan
-    triangles, `(F, 6, 3, 3)` barycentrics of those vertices with respect to the input triangle, and
-    `(F, 6)` whether each fan triangle exists. A triangle that needs no clipping comes back unchanged,
-    bit for bit, as its first fan triangle.
+    **Returns:** `(polygons, count)`: `(F, 8, 7)` vertices of the clipped convex polygons, each the
+    clip-space position (4) and the barycentrics with respect to the input triangle (3), and `(F,)`
+    int32 the number of vertices of each (0, or 3 to 8). A triangle that needs no clipping comes back
+    unchanged, bit for bit: `unclipped_polygons`.
     """
+    polygons, count = unclipped_polygons(tri_clip)
+    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
+    step = lambda carry, plane: (_clip_against(*carry, plane), None)
+    (polygons, count), _ = jax.lax.scan(step, (polygons, count), _clip_planes(resolution))
+    return polygons, count
+
+
+def unclipped_polygons(tri_clip: Float[Array, "F 3 4"]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:
+    """The triangles themselves as `clip_polygons`' polygons."""
     num = tri_clip.shape[0]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
     tri = jnp.concatenate([tri_clip, eye], axis=-1)  # (F, 3, 7): position and barycentrics
-    verts = jnp.concatenate([tri, jnp.zeros((num, 8 - 3, 7), tri.dtype)], axis=1)
-    count = jnp.full((num,), 3, jnp.int32)
-    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
-    step = lambda carry, plane: (_clip_against(*carry, plane), None)
-    (verts, count), _ = jax.lax.scan(step, (verts, count), _clip_planes(resolution))
-    j = jnp.arange(MAX_SUB)
-    fan = jnp.stack([jnp.zeros_like(j), j + 1, j + 2], axis=-1)  # (6, 3) polygon corners
-    sub = verts[:, fan]
-    return sub[..., :4], sub[..., 4:], j[None, :] + 2 < count[:, None]
+    return jnp.concatenate([tri, jnp.zeros((num, 8 - 3, 7), tri.dtype)], axis=1), jnp.full((num,), 3, jnp.int32)
+
+
+def fan_corners(polygons: Float[Array, "F 8 C"], k: Int[Array, ""]) -> Float[Array, "F 3 C"]:
+    """The corners `0, k + 1, k + 2` of fan triangle `k` (`0 <= k < MAX_SUB`) of each polygon (which
+    exists where `k + 2 < count`), for any per-vertex values of `clip_polygons`' polygons."""
+    return jnp.concatenate([polygons[:, :1], jax.lax.dynamic_slice_in_dim(polygons, k + 1, 2, axis=1)], axis=1)

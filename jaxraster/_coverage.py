@@ -75,24 +75,35 @@ def equal(a: tuple, b: tuple) -> Bool[Array, "*S"]:
 
 
 class Edges(eqx.Module):
-    """Integer edge setup of snapped triangles, oriented so the interior is on the positive side.
-
-    Fields are `(S, 3)` int32 arrays for the edges `v0 -> v1`, `v1 -> v2`, `v2 -> v0` (after the
-    orientation swap): start point `xa`, `ya`, direction `dx`, `dy`, and `owns` (bool), whether a tie
-    on that edge is covered (top or left edge). `area_sign` `(S,)` is the sign of twice the snapped
-    signed area before the swap (+1: clockwise on screen, i.e. back-facing in OpenGL's default).
-    """
+    """Snapped triangles' vertices `xa`, `ya` `(S, 3)` int32, ordered so the interior is on the
+    positive side of the edges `v0 -> v1`, `v1 -> v2`, `v2 -> v0`. Their directions `dx`, `dy` and
+    `owns` (whether a tie on the edge is covered: a top or left edge) are derived where they are used,
+    so that a gather of `Edges` moves only the vertices."""
 
     xa: Int[Array, "S 3"]
     ya: Int[Array, "S 3"]
-    dx: Int[Array, "S 3"]
-    dy: Int[Array, "S 3"]
-    owns: Bool[Array, "S 3"]
-    area_sign: Int[Array, " S"]
+
+    @property
+    def dx(self) -> Int[Array, "S 3"]:
+        return self.xa[..., _NEXT] - self.xa
+
+    @property
+    def dy(self) -> Int[Array, "S 3"]:
+        return self.ya[..., _NEXT] - self.ya
+
+    @property
+    def owns(self) -> Bool[Array, "S 3"]:
+        dx, dy = self.dx, self.dy
+        return (dy < 0) | ((dy == 0) & (dx > 0))
 
 
-def setup_edges(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> Edges:
-    """`Edges` of triangles with snapped vertex coordinates `x`, `y` `(S, 3)` (int32, 1/256 px)."""
+_NEXT = (1, 2, 0)
+
+
+def setup_edges(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> tuple[Edges, Int[Array, " S"]]:
+    """`Edges` of triangles with snapped vertex coordinates `x`, `y` `(S, 3)` (int32, 1/256 px), and
+    the sign of twice their snapped signed area `(S,)` (+1: clockwise on screen, i.e. back-facing in
+    OpenGL's default)."""
     dx01, dy01 = x[:, 1] - x[:, 0], y[:, 1] - y[:, 0]
     a = mul_exact(dx01, y[:, 2] - y[:, 0])
     b = mul_exact(dy01, x[:, 2] - x[:, 0])
@@ -100,10 +111,7 @@ def setup_edges(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> Edges:
     flip = (area_sign < 0)[:, None]
     x = jnp.where(flip, x[:, jnp.array([0, 2, 1])], x)
     y = jnp.where(flip, y[:, jnp.array([0, 2, 1])], y)
-    nxt = jnp.array([1, 2, 0])
-    dx, dy = x[:, nxt] - x, y[:, nxt] - y
-    owns = (dy < 0) | ((dy == 0) & (dx > 0))
-    return Edges(xa=x, ya=y, dx=dx, dy=dy, owns=owns, area_sign=area_sign)
+    return Edges(xa=x, ya=y), area_sign
 
 
 def row_terms(edges: Edges, rows: Int[Array, " R"]) -> tuple:

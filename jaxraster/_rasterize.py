@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
-from ._clip import MAX_SUB, clip_triangles, needs_clipping
+from ._clip import MAX_SUB, clip_polygons, fan_corners, needs_clipping, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream
@@ -43,16 +43,22 @@ class Fragments(eqx.Module):
 
 
 class _SubTriangles(eqx.Module):
-    """Clipped fan triangles, slot-major: `S = 6 F` rows, sub-triangle `s` is fan triangle `s // F` of
-    triangle `s % F`. Without clipping rows `F..<S` are dead, and rows `0..<F` are the
-    input triangles in order; ties between sub-triangles go to the lower `(triangle, fan slot)`."""
+    """Clipped fan triangles. Triangle `f` is clipped to a polygon of up to 8 vertices, cut into a fan
+    of `MAX_SUB` slots; the `S = MAX_SUB F` sub-triangles are slot-major, `s = k F + f` is slot `k`
+    (corners `0, k + 1, k + 2`) of triangle `f`. Without clipping, rows `F..<S` are dead and the
+    polygons are the triangles; ties between sub-triangles go to the lower `(triangle, slot)`."""
 
-    clip: Float[Array, "S 3 4"]  # clip-space vertices
-    bary: Float[Array, "S 3 3"]  # vertex barycentrics w.r.t. the original triangle
-    window: Float[Array, "S 3 3"]  # float window coordinates (x_w, y_w, z_w), unsnapped
+    vertices: Float[Array, "F*8 7"]  # polygon vertices: clip-space position, barycentrics w.r.t. the triangle
+    window: Float[Array, "F*8 3"]  # their float window coordinates (x_w, y_w, z_w), unsnapped
     live: Bool[Array, " S"]  # exists, nonzero snapped area, not culled, touches the viewport
     edges: Edges
     plane: Float[Array, "S 5"]  # depth plane (`depth_plane`)
+
+    def corner_rows(self, s: Int[Array, "*N"]) -> list[Int[Array, "*N"]]:
+        """Rows of `vertices` and `window` holding the three corners of sub-triangles `s >= 0`."""
+        num = self.vertices.shape[0] // 8
+        f, k = s % num, s // num
+        return [8 * f, 8 * f + k + 1, 8 * f + k + 2]
 
 
 def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Array, "*S 3"]:
@@ -70,13 +76,16 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # Opaque to XLA's constant folding: with the geometry a compile-time constant (a gradient with
     # respect to colours only, say) XLA would evaluate this setup at compile time, very slowly.
     tri_clip = jax.lax.optimization_barrier(tri_clip)
+    clipping = needs_clipping(tri_clip, resolution)
+    polygons, count = jax.lax.cond(clipping, lambda t: clip_polygons(t, resolution), unclipped_polygons, tri_clip)
+    window = computed_once(lambda p: _window(p[..., :4], resolution), count, polygons)
 
-    def setup(clip, bary, valid):  # any number of rows
-        window = computed_once(lambda c: _window(c, resolution), clip, clip)
+    def setup(k):  # fan slot k of every polygon: (F, ...) rows
+        clip, win, valid = fan_corners(polygons[..., :4], k), fan_corners(window, k), k + 2 < count
         ndc_x = safe_div(clip[..., 0], clip[..., 3])
         ndc_y = safe_div(clip[..., 1], clip[..., 3])
         x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
-        edges = setup_edges(x, y)
+        edges, area_sign = setup_edges(x, y)
         on_screen = (
             (jnp.max(x, axis=1) >= 0)
             & (jnp.min(x, axis=1) <= SUBPIXEL * w)
@@ -84,22 +93,17 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             & (jnp.min(y, axis=1) <= SUBPIXEL * h)
         )
         # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
-        facing = edges.area_sign < 0 if cull_backfaces else edges.area_sign != 0
-        return _SubTriangles(clip, bary, window, valid & facing & on_screen, edges, depth_plane(window))
+        facing = area_sign < 0 if cull_backfaces else area_sign != 0
+        return valid & facing & on_screen, edges, depth_plane(win)
 
-    def clipped(_):
-        clip, bary, valid = (jnp.swapaxes(a, 0, 1) for a in clip_triangles(tri_clip, resolution))  # slot-major
-        return setup(clip.reshape(-1, 3, 4), bary.reshape(-1, 3, 3), valid.reshape(-1))
-
-    def unclipped(first):  # clipped()'s live rows, bit for bit; fan triangles 1 to 5 are dead
-        dead = lambda a: jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)
-        return jax.tree.map(lambda a: jnp.concatenate([a, dead(a)]), first)
-
-    # Set up once per triangle in the common case, not 6 times. (As an operand of `cond`, `first` is
-    # computed before the padding: fused into it, it would be computed element by element, far slower.)
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), (num, 3, 3))
-    first = setup(tri_clip, eye, jnp.ones(num, bool))
-    return jax.lax.cond(needs_clipping(tri_clip, resolution), clipped, unclipped, first)
+    # Fan slots 1 to 5 exist only where a triangle was clipped: in the common case, one slot is set up
+    # (and the setup is compiled once).
+    slots = jnp.where(clipping, MAX_SUB, 1)
+    dead = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(setup, 0))
+    slot = lambda _, k: (None, jax.lax.cond(k < slots, setup, lambda _: dead, k))
+    _, table = jax.lax.scan(slot, None, jnp.arange(MAX_SUB))
+    live, edges, plane = jax.tree.map(lambda a: a.reshape(MAX_SUB * num, *a.shape[2:]), table)
+    return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 
 def _cofactors(tri_clip: Float[Array, "F 3 4"]) -> list[tuple[Array, Array, Array]]:
@@ -138,12 +142,13 @@ def _fragments(
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
     # cuts it into), mapped back to the original triangle through its vertices' barycentrics vb.
-    ex = [sub.window[:, i, 0][s] - xc for i in range(3)]
-    ey = [sub.window[:, i, 1][s] - yc for i in range(3)]
+    corners = sub.corner_rows(s)
+    ex = [sub.window[:, 0][c] - xc for c in corners]
+    ey = [sub.window[:, 1][c] - yc for c in corners]
     area = [ex[(i + 1) % 3] * ey[(i + 2) % 3] - ex[(i + 2) % 3] * ey[(i + 1) % 3] for i in range(3)]
     total = area[0] + area[1] + area[2]
     screen = [safe_div(area_i, total) for area_i in area]
-    vb = [[sub.bary[:, i, m][s] for m in range(3)] for i in range(3)]
+    vb = [[sub.vertices[:, 4 + m][c] for m in range(3)] for c in corners]
     bary_screen = jnp.stack([screen[0] * vb[0][m] + screen[1] * vb[1][m] + screen[2] * vb[2][m] for m in range(3)], -1)
     depth = plane_depth(jnp.stack([sub.plane[:, m][s] for m in range(5)], axis=-1), xc, yc)
     return Fragments(

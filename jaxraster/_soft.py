@@ -80,7 +80,8 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
     for k in range(3):  # the exact coverage test of the resolver: the sign agrees with `rasterize`
         inside &= inside_edge(mul_exact(e.dx[..., k], py - e.ya[..., k]), mul_exact(e.dy[..., k], px - e.xa[..., k]),
                               e.owns[..., k])
-    win = sub.window[s]  # (H, W, 3, 3), differentiable
+    corners = sub.corner_rows(s)
+    win = jnp.stack([sub.window[c] for c in corners], axis=-2)  # (H, W, 3, 3), differentiable
     xc, yc = pixel_centres(resolution, win.dtype)
     d2, qx, qy = nearest_edge_point([win[..., k, 0] for k in range(3)], [win[..., k, 1] for k in range(3)], xc, yc)
     logit = jnp.where(hit, jnp.where(inside, d2, -d2) / sigma, 0)
@@ -94,11 +95,11 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
         return safe_div(b, b[..., 0:1] + b[..., 1:2] + b[..., 2:3])
 
     def to_triangle(b):
-        vb = sub.bary[s]
+        vb = jnp.stack([sub.vertices[c, 4:] for c in corners], axis=-2)
         return b[..., 0:1] * vb[..., 0, :] + b[..., 1:2] * vb[..., 1, :] + b[..., 2:3] * vb[..., 2, :]
 
     screen = normalized(jnp.clip(normalized(area), 0, 1))  # rounding can put q a hair outside
-    perspective = normalized(safe_div(screen, sub.clip[s][..., 3]))
+    perspective = normalized(safe_div(screen, jnp.stack([sub.vertices[c, 3] for c in corners], axis=-1)))
     depth = screen[..., 0] * win[..., 0, 2] + screen[..., 1] * win[..., 1, 2] + screen[..., 2] * win[..., 2, 2]
     outside = hit & ~inside
     clamped = Fragments(

@@ -190,12 +190,13 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         ok_col = (col < (c0[s] + cols[s])[:, None]) & (first + slot < total)[:, None]
         ok_row = row < (r0[s] + rows[s])[:, None]
         e = jax.tree.map(lambda a: a[s], edges)
+        dx, dy, owns = e.dx, e.dy, e.owns
         px0, py0 = SUBPIXEL * col[:, 0] + SUBPIXEL // 2, SUBPIXEL * row[:, 0] + SUBPIXEL // 2
         rows_k, cols_k = [], []
         for k in range(3):
-            threshold = tile_threshold(e.dx[:, k], e.dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], e.owns[:, k])
-            rows_k.append(e.dx[:, k, None] * step)
-            cols_k.append(threshold[:, None] + e.dy[:, k, None] * step)
+            threshold = tile_threshold(dx[:, k], dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], owns[:, k])
+            rows_k.append(dx[:, k, None] * step)
+            cols_k.append(threshold[:, None] + dy[:, k, None] * step)
         plane = planes[s]
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import jaxraster as jr
-from jaxraster._clip import clip_triangles
+from jaxraster._clip import clip_polygons, fan_corners
 from jaxraster._rasterize import rasterize_reference
 from reference import ray_cast, scanline_masks, stable_ray_cast
 
@@ -81,9 +81,9 @@ def test_tie_with_a_clipped_fan_triangle_goes_to_lower_id():
     second one (the same clip-space bits, so the same depth plane). Where they coincide the tie goes to
     triangle 0, although its second fan triangle comes after triangle 1's in memory."""
     tri = np.array([[-0.6, -0.5, -3.0, 1.0], [0.7, -0.4, 0.5, 1.0], [0.0, 0.8, 0.2, 1.0]], np.float32)
-    sub_clip, _, valid = clip_triangles(jnp.asarray(tri[None]), RES)
-    assert np.asarray(valid)[0].tolist() == [True, True, False, False, False, False]
-    second = np.asarray(sub_clip)[0, 1]
+    polygons, count = clip_polygons(jnp.asarray(tri[None]), RES)
+    assert int(count[0]) == 4  # a fan of two triangles
+    second = np.asarray(fan_corners(polygons, jnp.int32(1)))[0, :, :4]
     pos = np.concatenate([tri, second])
     faces = np.array([[0, 1, 2], [3, 4, 5]])
     alone = np.asarray(jr.rasterize(second, np.array([[0, 1, 2]]), resolution=RES).triangle_id) == 0
