@@ -137,17 +137,22 @@ def _fragments(
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
     cofactors = computed_once(_cofactors, sub_id, tri)
-    lam = [xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]
+    # Each (3, H, W) stage in memory: fused into the (H, W, 3) outputs, each of the three channels of a
+    # pixel would gather and compute all three again (for the normalizing sum). Keyed on `tri`, not on
+    # the ids: under `rasterize_layers`' vmap over layers it stays a `cond`, compiled as in `rasterize`,
+    # so that one layer is bit for bit the hard render.
+    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri)
     total = lam[0] + lam[1] + lam[2]
-    bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
+    bary = jnp.stack([safe_div(lam[i], total) for i in range(3)], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
     # cuts it into), mapped back to the original triangle through its vertices' barycentrics vb.
     corners = sub.corner_rows(s)
     ex = [sub.window[:, 0][c] - xc for c in corners]
     ey = [sub.window[:, 1][c] - yc for c in corners]
-    area = [ex[(i + 1) % 3] * ey[(i + 2) % 3] - ex[(i + 2) % 3] * ey[(i + 1) % 3] for i in range(3)]
+    cross = lambda i, j: ex[i] * ey[j] - ex[j] * ey[i]
+    area = computed_once(lambda: jnp.stack([cross((i + 1) % 3, (i + 2) % 3) for i in range(3)]), tri)
     total = area[0] + area[1] + area[2]
-    screen = [safe_div(area_i, total) for area_i in area]
+    screen = [safe_div(area[i], total) for i in range(3)]
     vb = [[sub.vertices[:, 4 + m][c] for m in range(3)] for c in corners]
     bary_screen = jnp.stack([screen[0] * vb[0][m] + screen[1] * vb[1][m] + screen[2] * vb[2][m] for m in range(3)], -1)
     depth = plane_depth(jnp.stack([sub.plane[:, m][s] for m in range(5)], axis=-1), xc, yc)
