@@ -143,18 +143,17 @@ def _fragments(
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
     cofactors = computed_once(_cofactors, sub_id, tri)
-    # Each (3, H, W) stage in memory: fused into the (H, W, 3) outputs, each of the three channels of a
-    # pixel would gather and compute all three again (for the normalizing sum). Keyed on `tri`, not on
-    # the ids: under `rasterize_layers`' vmap over layers it stays a `cond`, compiled as in `rasterize`,
-    # so that one layer is bit for bit the hard render.
-    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri)
+    lam = [xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]
     total = lam[0] + lam[1] + lam[2]
-    bary = jnp.stack([safe_div(lam[i], total) for i in range(3)], axis=-1)
+    bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
     # cuts it into), mapped back to the original triangle through its vertices' barycentrics vb.
     corners = sub.corner_rows(s)
     ex = [sub.window[:, 0][c] - xc for c in corners]
     ey = [sub.window[:, 1][c] - yc for c in corners]
+    # In (3, H, W) memory: fused into the (H, W, 3) output, each of its channels would gather and compute
+    # all three again (for the normalizing sum). Keyed on `tri`, not on the ids: under
+    # `rasterize_layers`' vmap over layers it stays a `cond`, compiled as in `rasterize`.
     cross = lambda i, j: ex[i] * ey[j] - ex[j] * ey[i]
     area = computed_once(lambda: jnp.stack([cross((i + 1) % 3, (i + 2) % 3) for i in range(3)]), tri)
     total = area[0] + area[1] + area[2]
