@@ -22,7 +22,7 @@ from ._checks import check_faces, check_float_array, check_resolution, finite_or
 from ._clip import MAX_SUB, clip_polygons, fan_corners, needs_clipping, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
-from ._visibility import resolve_all_pairs, resolve_stream
+from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
 from ._xla import computed_once
 
 class Fragments(eqx.Module):
@@ -56,15 +56,8 @@ class _SubTriangles(eqx.Module):
 
     def corner_rows(self, s: Int[Array, "*N"]) -> list[Int[Array, "*N"]]:
         """Rows of `vertices` and `window` holding the three corners of sub-triangles `s >= 0`."""
-        f, k = _triangle_and_slot(s, self.vertices.shape[0] // 8)
+        f, k = triangle_and_slot(s, self.vertices.shape[0] // 8)
         return [8 * f, 8 * f + k + 1, 8 * f + k + 2]
-
-
-def _triangle_and_slot(s: Int[Array, "*N"], num: int) -> tuple[Int[Array, "*N"], Int[Array, "*N"]]:
-    """Triangle `s % F` and fan slot `s // F` of sub-triangles `s >= 0` (truncating division: for
-    `s >= 0` the same, without the sign fix-up of Python's `%`)."""
-    num = jnp.asarray(num, s.dtype)
-    return jax.lax.rem(s, num), jax.lax.div(s, num)
 
 
 def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Array, "*S 3"]:
@@ -135,7 +128,7 @@ def _fragments(
     h, w = resolution
     hit = sub_id >= 0
     s = jnp.where(hit, sub_id, 0)
-    f, _ = _triangle_and_slot(s, tri_clip.shape[0])
+    f, _ = triangle_and_slot(s, tri_clip.shape[0])
     xc, yc = pixel_centres(resolution, tri_clip.dtype)
     xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.

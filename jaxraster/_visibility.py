@@ -51,10 +51,17 @@ def compact(mask: Bool[Array, " S"]) -> tuple[Int[Array, " S"], Int[Array, ""]]:
     return idx, pos[-1] + 1
 
 
+def triangle_and_slot(s: Int[Array, "*N"], tris: int) -> tuple[Int[Array, "*N"], Int[Array, "*N"]]:
+    """Triangle `s % T` and fan slot `s // T` of sub-triangles `s >= 0` (truncating division: for
+    `s >= 0` the same, without the sign fix-up of Python's `%`)."""
+    tris = jnp.asarray(tris, s.dtype)
+    return jax.lax.rem(s, tris), jax.lax.div(s, tris)
+
+
 def _rank(s: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
     """Tie rank of sub-triangles `s >= 0` (module docstring)."""
-    tris = jnp.asarray(tris, s.dtype)
-    return jax.lax.rem(s, tris) * slots + jax.lax.div(s, tris)  # truncating: s >= 0
+    triangle, slot = triangle_and_slot(s, tris)
+    return triangle * slots + slot
 
 
 def _unrank(rank: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
