@@ -4,7 +4,9 @@ Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half 
 perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 101,120 faces, the
 memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2. Per configuration:
 compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vertex colours and the
-light position), peak resident memory (each configuration runs in its own process). Peers, when
+light position), peak resident memory. Each configuration runs twice, each time in a process of its
+own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
+`malloc`, whose per-call page faults cost XLA:CPU up to a quarter of the time. Peers, when
 installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
 per-vertex colours, depth test and readback) and jaxrenderer (its Gouraud shader, in the virtual
 environment `--jaxrenderer-python`, which needs an old jax; `experiments/peers/jaxrenderer_peer.py`).
@@ -28,6 +30,8 @@ import numpy as np
 SUBDIVISIONS = [2, 3, 4, 5, 6]
 RESOLUTIONS = [256, 512, 1024]
 PEERS = Path(__file__).parent / "peers"
+# jaxrenderer runs on XLA:CPU too: the same malloc settings as `jaxraster.reuse_freed_memory`.
+REUSE_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**30), "MALLOC_ARENA_MAX": "1"}
 
 
 def scene(kind: str):
@@ -55,12 +59,16 @@ def scene(kind: str):
     return pos, faces, colors, vp
 
 
-def run_one(kind: str, size: int, repeats: int) -> dict:
-    """Time jaxraster on one configuration (called in a fresh process)."""
+def run_one(kind: str, size: int, repeats: int, reuse: bool) -> dict:
+    """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
+    glibc's default `malloc`."""
     import jax
     import jax.numpy as jnp
 
     import jaxraster as jr
+
+    if reuse:
+        assert jr.reuse_freed_memory()
 
     pos, faces, colors, vp = scene(kind)
     faces = jnp.asarray(faces)
@@ -71,12 +79,14 @@ def run_one(kind: str, size: int, repeats: int) -> dict:
         pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
         frags = jr.rasterize(pos_clip, faces, resolution=resolution)
         attrs = jr.interpolate(jnp.concatenate([normals, positions, colors], 1), frags, faces)
-        n, to_light = jr.safe_normalize(attrs[..., :3]), jr.safe_normalize(light - attrs[..., 3:6])
-        # Written out: XLA on CPU reduces over a size-3 last axis (and, in the gradient, transposes a
-        # broadcast along it) many times slower than it adds three terms (README, "Performance notes").
-        cosine = n[..., 0:1] * to_light[..., 0:1] + n[..., 1:2] * to_light[..., 1:2] + n[..., 2:3] * to_light[..., 2:3]
-        diffuse = 0.1 + 0.9 * jnp.clip(cosine, 0, 1)
-        return attrs[..., 6:] * jnp.concatenate([diffuse] * 3, axis=-1)
+        # Split, and the dot product written out: XLA on CPU reduces over a size-3 last axis many times
+        # slower than it adds three terms, and in the gradient it pads every slice to the whole array
+        # (the parts of a split are concatenated instead). README, "Performance notes".
+        normal, position, color = jnp.split(attrs, 3, axis=-1)
+        n, to_light = jr.safe_normalize(normal), jr.safe_normalize(light - position)
+        (n0, n1, n2), (l0, l1, l2) = jnp.split(n, 3, axis=-1), jnp.split(to_light, 3, axis=-1)
+        diffuse = 0.1 + 0.9 * jnp.clip(n0 * l0 + n1 * l1 + n2 * l2, 0, 1)
+        return color * jnp.concatenate([diffuse] * 3, axis=-1)
 
     target = jnp.zeros((size, size, 3))
     forward = jax.jit(shade)
@@ -166,7 +176,8 @@ def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: 
         limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # fail, not swap
         try:
             done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path)], cwd=tmp,
-                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit, check=False)
+                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit, check=False,
+                                  env={**os.environ, **REUSE_FREED_MEMORY})
         except subprocess.TimeoutExpired:
             return {"status": "timeout", "why": f"over {timeout_s:.0f} s"}
     if done.returncode != 0:
@@ -185,23 +196,27 @@ def main():
     parser.add_argument("--jaxrenderer-python", type=Path, default=Path("/opt/jr-venv/bin/python"))
     parser.add_argument("--jaxrenderer-max-work", type=float, default=4e8, help="max pixels x faces")
     parser.add_argument("--jaxrenderer-timeout", type=float, default=300.0, help="seconds per config")
-    parser.add_argument("--one", nargs=2, metavar=("KIND", "SIZE"), help=argparse.SUPPRESS)
+    parser.add_argument("--one", nargs=3, metavar=("KIND", "SIZE", "MALLOC"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats)))
+        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats, args.one[2] == "reuse")))
         return
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for size in args.sizes:
         for kind in args.kinds:
-            cmd = [sys.executable, __file__, "--one", kind, str(size), "--repeats", str(args.repeats)]
-            row = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+            one = lambda malloc: json.loads(subprocess.run(
+                [sys.executable, __file__, "--one", kind, str(size), malloc, "--repeats", str(args.repeats)],
+                capture_output=True, text=True, check=True).stdout.splitlines()[-1])
+            row, default = one("reuse"), one("default")
+            row["default_malloc"] = {k: default[k] for k in ("forward_ms", "vjp_ms", "peak_rss_mib")}
             row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats)
             row["jaxrenderer"] = run_jaxrenderer(kind, size, args.repeats, args.jaxrenderer_python,
                                                  args.jaxrenderer_max_work, args.jaxrenderer_timeout)
             rows.append(row)
             print(f"{kind:6s} {size:5d}^2 F={row['faces']:6d}  compile {row['compile_s']:.2f}s  "
                   f"fwd {row['forward_ms']:8.2f} ms  vjp {row['vjp_ms']:8.2f} ms  peak {row['peak_rss_mib']:.0f} MiB  "
+                  f"(default malloc: fwd {default['forward_ms']:.2f} vjp {default['vjp_ms']:.2f})  "
                   f"llvmpipe {_ms(row['llvmpipe'])}  jaxrenderer {_ms(row['jaxrenderer'])}", flush=True)
     machine = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
     (args.out / "results.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
@@ -225,17 +240,20 @@ def _ratio(peer, row):
 
 
 def markdown(rows, machine) -> str:
-    head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | llvmpipe ms (ratio) "
-            "| jaxrenderer ms (ratio) |\n|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | default malloc: forward / VJP ms "
+            "| llvmpipe ms (ratio) | jaxrenderer ms (ratio) |\n|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
+        d = r["default_malloc"]
         lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
-                     f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {_ratio(r['llvmpipe'], r)} "
-                     f"| {_ratio(r.get('jaxrenderer'), r)} |")
+                     f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {d['forward_ms']:.2f} / {d['vjp_ms']:.2f} "
+                     f"| {_ratio(r['llvmpipe'], r)} | {_ratio(r.get('jaxrenderer'), r)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
-    note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. Ratio = peer time / jaxraster time "
-            "(above 1: jaxraster is faster). jaxrenderer " + (", ".join(why) if why else "ran everywhere") + ".\n")
+    note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. jaxraster and jaxrenderer with "
+            "`reuse_freed_memory` (its malloc settings), except the default-malloc column. Ratio = peer time / "
+            "jaxraster time (above 1: jaxraster is faster). jaxrenderer "
+            + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
 
 

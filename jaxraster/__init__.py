@@ -29,6 +29,7 @@ from ._shading import (
     phong as phong,
 )
 from ._texture import sample_texture as sample_texture
+from ._xla import reuse_freed_memory as reuse_freed_memory
 from ._transforms import (
     look_at as look_at,
     normal_matrix as normal_matrix,

@@ -45,8 +45,13 @@ def safe_normalize(v: Float[ArrayLike, "... D"]) -> Float[Array, "... D"]:
 
 
 def _sum_last(x: Float[Array, "... D"]) -> Float[Array, "... 1"]:
-    """Sum over the last axis, written out: XLA on CPU reduces over a short last axis many times slower."""
-    return sum(x[..., i : i + 1] for i in range(x.shape[-1]))
+    """Sum over the last axis, written out: XLA on CPU reduces over a short last axis many times slower.
+    Split, not sliced: in the gradient the parts are concatenated, where slices would be padded."""
+    parts = jnp.split(x, x.shape[-1], axis=-1)
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return total
 
 
 def _inverse_norm(v: Float[Array, "... D"]) -> Float[Array, "... 1"]:

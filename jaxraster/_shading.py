@@ -127,9 +127,11 @@ def clamped_pow(x: Float[ArrayLike, "*S"], e: Float[ArrayLike, "*S"]) -> Float[A
 
 # Shading runs once per pixel under vmap, so its 3-vectors become (pixels, 3) arrays. XLA on CPU
 # reduces over such a size-3 axis several times slower than it adds three products, so dot
-# products and normalisation are written out by component here.
+# products and normalisation are written out by component here, unstacked rather than indexed (in the
+# gradient the components are then stacked, where indexing would pad each to (pixels, 3)).
 def _dot(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, ""]:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    (a0, a1, a2), (b0, b1, b2) = jnp.unstack(a), jnp.unstack(b)
+    return a0 * b0 + a1 * b1 + a2 * b2
 
 
 @jax.custom_jvp

@@ -1,9 +1,14 @@
-"""Control over XLA:CPU's fusion, where it costs many times the work.
+"""Control over XLA:CPU's fusion and memory, where they cost many times the work.
 
 XLA:CPU fuses cheap producers into every consumer loop: a value computed once per triangle is then
 recomputed once per pixel, and a value read by three scatters is computed three times.
 `jax.lax.optimization_barrier` does not survive its pipeline; a `cond`'s branches are compiled apart.
+
+It also allocates a compiled function's buffers afresh on every call, and glibc's `malloc` maps blocks
+above 32 MiB from the OS and unmaps them on free: every page of them faults again on the next call.
 """
+
+import ctypes
 
 import jax
 import jax.numpy as jnp
@@ -24,3 +29,31 @@ def computed_once(fn, key: Array, *args) -> PyTree[Array]:
         return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *a))
 
     return jax.lax.cond(b | ~b, fn, zeros, *args)
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8  # glibc's mallopt parameters
+
+
+def reuse_freed_memory(limit: int = 2**30) -> bool:
+    """Let glibc's `malloc` keep freed blocks of up to `limit` bytes for reuse, instead of returning
+    them to the OS: XLA:CPU's per-call buffers then stop page-faulting on every call.
+
+    Measured on a 2-core VM (`experiments/bench_raster.py`): the VJP at 512^2 took 10,800 page faults
+    per call (42 MiB of buffers), about a fifth of its time; the forward pass at 1024^2, 28,000.
+
+    Call it once, first, before any JAX computation: it also makes every thread allocate from the main
+    heap (a thread's own heap returns a block to the OS as soon as the block is free), which holds
+    only for threads that have not allocated yet. Process-wide; freed memory then stays with the
+    process (up to `limit` bytes at the top of the heap). Returns False, changing nothing, where the C
+    library is not glibc. `limit` at most `2^31 - 1`.
+    """
+    if not 0 < limit < 2**31:
+        raise ValueError(f"limit must be in [1, 2^31 - 1] bytes, got {limit}")
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # Blocks below `limit` come from the heap, the heap is not trimmed back below it, and there is one heap.
+    settings = [(_M_MMAP_THRESHOLD, limit), (_M_TRIM_THRESHOLD, limit), (_M_ARENA_MAX, 1)]
+    return all([bool(mallopt(key, value)) for key, value in settings])
