@@ -65,12 +65,16 @@ def _blend_jvp(primals, tangents):
     d_out = jnp.zeros_like(out)
     if not isinstance(d_bary, SymbolicZero):
         values = attributes[corners]
-        d_out += sum(d_bary[..., k : k + 1] * values[..., k, :] for k in range(3))
+        d_out += sum(d * values[..., k, :] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
     if not isinstance(d_attributes, SymbolicZero) and out.shape[-1] > 0:
         # Split, not sliced: the gradient then concatenates the channels' scatters, and XLA drops those of
         # channels nobody differentiates (sliced, it sums padded columns and computes them all).
         channels = jnp.split(d_attributes, out.shape[-1], axis=1)
-        columns = [sum(bary[..., k] * channel[:, 0][corners[..., k]] for k in range(3)) for channel in channels]
+        # Background pixels gather from, and in the gradient scatter to, no vertex: scattered to the
+        # vertices of triangle 0, their zeros would queue up on the same few memory words.
+        vertex = [jnp.where(hit, corners[..., k], attributes.shape[0]) for k in range(3)]
+        gather = lambda column, k: column.at[vertex[k]].get(mode="fill", fill_value=0)
+        columns = [sum(bary[..., k] * gather(channel[:, 0], k) for k in range(3)) for channel in channels]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
         d_out += jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
     return out, jnp.where(hit[..., None], d_out, 0)
