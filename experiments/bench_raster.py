@@ -31,7 +31,7 @@ SUBDIVISIONS = [2, 3, 4, 5, 6]
 RESOLUTIONS = [256, 512, 1024]
 PEERS = Path(__file__).parent / "peers"
 # jaxrenderer runs on XLA:CPU too: the same malloc settings as `jaxraster.reuse_freed_memory`.
-REUSE_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**30), "MALLOC_ARENA_MAX": "1"}
+REUSE_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**30)}
 
 
 def scene(kind: str):

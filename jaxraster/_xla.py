@@ -31,7 +31,7 @@ def computed_once(fn, key: Array, *args) -> PyTree[Array]:
     return jax.lax.cond(b | ~b, fn, zeros, *args)
 
 
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8  # glibc's mallopt parameters
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
 
 
 def reuse_freed_memory(limit: int = 2**30) -> bool:
@@ -39,13 +39,12 @@ def reuse_freed_memory(limit: int = 2**30) -> bool:
     them to the OS: XLA:CPU's per-call buffers then stop page-faulting on every call.
 
     Measured on a 2-core VM (`experiments/bench_raster.py`): the VJP at 512^2 took 10,800 page faults
-    per call (42 MiB of buffers), about a fifth of its time; the forward pass at 1024^2, 28,000.
+    per call (42 MiB of buffers), about a third of its time; the forward pass at 1024^2, 28,000.
 
-    Call it once, first, before any JAX computation: it also makes every thread allocate from the main
-    heap (a thread's own heap returns a block to the OS as soon as the block is free), which holds
-    only for threads that have not allocated yet. Process-wide; freed memory then stays with the
-    process (up to `limit` bytes at the top of the heap). Returns False, changing nothing, where the C
-    library is not glibc. `limit` at most `2^31 - 1`.
+    Process-wide, for the blocks of the main heap (a thread's own heap still returns a block to the OS
+    once it is free; a single heap for all threads would avoid that, but doubled compile times here).
+    Freed memory then stays with the process, up to `limit` bytes at the top of the heap. Returns
+    False, changing nothing, where the C library is not glibc. `limit` at most `2^31 - 1`.
     """
     if not 0 < limit < 2**31:
         raise ValueError(f"limit must be in [1, 2^31 - 1] bytes, got {limit}")
@@ -54,6 +53,5 @@ def reuse_freed_memory(limit: int = 2**30) -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    # Blocks below `limit` come from the heap, the heap is not trimmed back below it, and there is one heap.
-    settings = [(_M_MMAP_THRESHOLD, limit), (_M_TRIM_THRESHOLD, limit), (_M_ARENA_MAX, 1)]
-    return all([bool(mallopt(key, value)) for key, value in settings])
+    # Blocks below `limit` come from the heap, and the heap is not trimmed back below it.
+    return all([bool(mallopt(key, limit)) for key in (_M_MMAP_THRESHOLD, _M_TRIM_THRESHOLD)])
