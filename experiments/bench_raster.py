@@ -78,14 +78,12 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool) -> dict:
     def shade(positions, colors, light):
         pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
         frags = jr.rasterize(pos_clip, faces, resolution=resolution)
-        # What is differentiated (colours) apart from what is not: the gradient of an interpolated array
-        # moves all of its channels. Split, and the dot product written out: XLA on CPU reduces over a
-        # size-3 last axis many times slower than it adds three terms, and in the gradient it pads every
-        # slice to the whole array (the parts of a split are concatenated). The light by components: its
-        # gradient is then three sums over the image, not an (H, W, 3) -> (3,) reduction. README,
-        # "Performance notes".
-        normal, position = jnp.split(jr.interpolate(jnp.concatenate([normals, positions], 1), frags, faces), 2, -1)
-        color = jr.interpolate(colors, frags, faces)
+        # Three arrays in one pass, not one of 9 channels: the gradient then moves only the colours'
+        # channels. Split, and the dot product written out: XLA on CPU reduces over a size-3 last axis
+        # many times slower than it adds three terms, and in the gradient it pads every slice to the
+        # whole array (the parts of a split are concatenated). The light by components: its gradient is
+        # then three sums over the image, not an (H, W, 3) -> (3,) reduction. README, "Performance notes".
+        normal, position, color = jr.interpolate((normals, positions, colors), frags, faces)
         to_light = jnp.concatenate([c - p for c, p in zip(jnp.split(light, 3), jnp.split(position, 3, -1))], -1)
         n, to_light = jr.safe_normalize(normal), jr.safe_normalize(to_light)
         (n0, n1, n2), (l0, l1, l2) = jnp.split(n, 3, axis=-1), jnp.split(to_light, 3, axis=-1)

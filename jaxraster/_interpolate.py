@@ -1,8 +1,11 @@
 """interpolate(): per-vertex attributes carried to pixels through `Fragments`."""
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float, Int
 
@@ -13,39 +16,57 @@ from ._xla import computed_once
 
 @eqx.filter_jit
 def interpolate(
-    attributes: Float[ArrayLike, "V C"],
+    attributes: Float[ArrayLike, "V C"] | Sequence[Float[ArrayLike, "V _"]],
     fragments: Fragments,
     faces: Int[ArrayLike, "F 3"],
     *,
     perspective: bool = True,
-) -> Float[Array, "H W C"]:
+) -> Float[Array, "H W C"] | tuple[Float[Array, "H W _"], ...]:
     """Interpolate per-vertex `attributes` at every pixel centre.
 
     **Arguments:**
 
-    - `attributes`: `(V, C)` float values per vertex (colour, depth, normal, uv, world position...).
+    - `attributes`: `(V, C)` float values per vertex (colour, depth, normal, uv, world position...), or
+      a tuple or list of such arrays `(V, C_i)`, interpolated in one pass. Give what you differentiate
+      and what you do not as separate arrays: the gradient moves every channel of a differentiated
+      array through memory, and none of an array that is not differentiated.
     - `fragments`: the `Fragments` that `rasterize` returned for these `faces`.
     - `faces`: `(F, 3)` int32, the same array given to `rasterize`.
     - `perspective`: perspective-correct (default) or, if False, affine in screen space (OpenGL's
       `noperspective`; for a clipped triangle, affine over its visible clipped part). Keyword only.
 
-    **Returns:** `(H, W, C)`, zeros on background. Differentiable in `attributes` and, through the
-    barycentrics, in the positions given to `rasterize`.
+    **Returns:** `(H, W, C)`, zeros on background; for a tuple or list, the tuple of `(H, W, C_i)`.
+    Differentiable in `attributes` and, through the barycentrics, in the positions given to `rasterize`.
     """
-    attributes = check_float_array(attributes, "attributes", (None, None))
+    several = isinstance(attributes, (tuple, list))
+    parts = tuple(attributes) if several else (attributes,)
+    if not parts:
+        raise ValueError("attributes must hold at least one (V, C) array")
+    parts = [check_float_array(a, "attributes", (None, None)) for a in parts]
+    if len({a.shape[0] for a in parts}) != 1:
+        raise ValueError(f"attributes must have the same number of vertices V, got {[a.shape for a in parts]}")
+    dtype = jnp.result_type(*parts)
     faces = check_faces(faces)
     tid = fragments.triangle_id
     hit = tid >= 0
     corners = faces[jnp.where(hit, tid, 0)]  # (H, W, 3) vertex indices
     bary = fragments.bary if perspective else fragments.bary_screen
-    return _blend(attributes, corners, bary.astype(attributes.dtype), hit)
+    out = _blend(tuple(a.astype(dtype) for a in parts), corners, bary.astype(dtype), hit)
+    return out if several else out[0]
+
+
+def _widths_to_splits(parts) -> list[int]:
+    """Where the channels of `parts` end in their concatenation, but the last."""
+    return [int(n) for n in np.cumsum([a.shape[1] for a in parts])[:-1]]
 
 
 @jax.custom_jvp
-def _blend(attributes: Float[Array, "V C"], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"], hit):
-    """`sum_k bary[..., k] attributes[corners[..., k]]` where `hit`, else 0: `(H, W, C)`. Computed once
-    into memory: fused into each of its consumers (a shader's slices, say), it would be recomputed."""
-    return computed_once(_blend_values, corners, attributes, corners, bary, hit)
+def _blend(parts: tuple[Float[Array, "V _"], ...], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"], hit):
+    """`sum_k bary[..., k] part[corners[..., k]]` where `hit`, else 0, for each part: `(H, W, C_i)`.
+    Computed once into memory (all parts in one pass): fused into each of its consumers (a shader's
+    slices, say), it would be recomputed."""
+    values = computed_once(_blend_values, corners, jnp.concatenate(parts, axis=1), corners, bary, hit)
+    return tuple(jnp.split(values, _widths_to_splits(parts), axis=-1))
 
 
 def _blend_values(attributes, corners, bary, hit):
@@ -58,26 +79,31 @@ def _blend_values(attributes, corners, bary, hit):
 def _blend_jvp(primals, tangents):
     """The same derivative, but the attribute tangents gathered one channel and corner at a time: their
     transpose (the gradient) is then one scalar scatter-add per channel and corner, many times faster on
-    CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is."""
-    attributes, corners, bary, hit = primals
-    d_attributes, _, d_bary, _ = tangents
-    out = _blend(attributes, corners, bary, hit)
-    d_out = jnp.zeros_like(out)
+    CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is. Parts without a
+    tangent cost nothing."""
+    parts, corners, bary, hit = primals
+    d_parts, _, d_bary, _ = tangents
+    outs = _blend(parts, corners, bary, hit)
+    d_outs = [jnp.zeros_like(out) for out in outs]
     if not isinstance(d_bary, SymbolicZero):
-        values = attributes[corners]
-        d_out += sum(d * values[..., k, :] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
-    if not isinstance(d_attributes, SymbolicZero) and out.shape[-1] > 0:
+        values = jnp.concatenate(parts, axis=1)[corners]
+        d_values = sum(d * values[..., k, :] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
+        d_outs = [a + b for a, b in zip(d_outs, jnp.split(d_values, _widths_to_splits(parts), axis=-1))]
+    # Background pixels gather from, and in the gradient scatter to, no vertex: scattered to the vertices
+    # of triangle 0, their zeros would queue up on the same few memory words.
+    num = parts[0].shape[0]
+    vertex = [jnp.where(hit, corners[..., k], num) for k in range(3)]
+    gather = lambda column, k: column.at[vertex[k]].get(mode="fill", fill_value=0)
+    for i, d_part in enumerate(d_parts):
+        if isinstance(d_part, SymbolicZero) or d_part.shape[1] == 0:
+            continue
         # Split, not sliced: the gradient then concatenates the channels' scatters, and XLA drops those of
         # channels nobody differentiates (sliced, it sums padded columns and computes them all).
-        channels = jnp.split(d_attributes, out.shape[-1], axis=1)
-        # Background pixels gather from, and in the gradient scatter to, no vertex: scattered to the
-        # vertices of triangle 0, their zeros would queue up on the same few memory words.
-        vertex = [jnp.where(hit, corners[..., k], attributes.shape[0]) for k in range(3)]
-        gather = lambda column, k: column.at[vertex[k]].get(mode="fill", fill_value=0)
+        channels = jnp.split(d_part, d_part.shape[1], axis=1)
         columns = [sum(bary[..., k] * gather(channel[:, 0], k) for k in range(3)) for channel in channels]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
-        d_out += jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
-    return out, jnp.where(hit[..., None], d_out, 0)
+        d_outs[i] = d_outs[i] + jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
+    return outs, tuple(jnp.where(hit[..., None], d, 0) for d in d_outs)
 
 
 _blend.defjvp(_blend_jvp, symbolic_zeros=True)

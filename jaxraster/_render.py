@@ -235,14 +235,12 @@ def _check_attributes(attributes: PyTree) -> int:
 
 
 def _interpolate_tree(varyings: PyTree, fragments, faces, perspective: bool) -> PyTree:
-    """Interpolate every leaf of `varyings` (each `(V, ...)`) in one pass: `(H, W, ...)` leaves."""
+    """Interpolate every leaf of `varyings` (each `(V, ...)`) in one pass: `(H, W, ...)` leaves. The
+    leaves stay apart, so that the gradient moves only those that are differentiated."""
     leaves, treedef = jax.tree.flatten(varyings)
     num = leaves[0].shape[0]
-    flat = jnp.concatenate([leaf.reshape(num, -1) for leaf in leaves], axis=1)
-    values = interpolate(flat, fragments, faces, perspective=perspective)
-    h, w = values.shape[:2]
-    ends = np.cumsum([int(np.prod(leaf.shape[1:])) for leaf in leaves])
-    parts = jnp.split(values, ends[:-1], axis=-1)
+    parts = interpolate([leaf.reshape(num, -1) for leaf in leaves], fragments, faces, perspective=perspective)
+    h, w = parts[0].shape[:2]
     return treedef.unflatten([p.reshape(h, w, *leaf.shape[1:]) for p, leaf in zip(parts, leaves)])
 
 

@@ -161,3 +161,29 @@ def test_interpolate_gradient_of_some_channels_and_of_none(request):
     empty = jnp.zeros((4, 0))
     assert jr.interpolate(empty, fr, faces).shape == (*RES, 0)
     assert jax.grad(lambda a: jnp.sum(jr.interpolate(a, fr, faces)))(empty).shape == (4, 0)
+
+
+def test_interpolate_several_arrays_in_one_pass(request):
+    """A tuple or list of attribute arrays: each result equals its own `interpolate`, bit for bit; the
+    gradient with respect to one of them (the others constants) equals the plain formula's."""
+    request.getfixturevalue("x64")
+    pos, faces, uv, _, _ = _tilted_plane(jnp.float64)
+    fr = jr.rasterize(pos, faces, resolution=RES)
+    rng = np.random.default_rng(3)
+    fixed, colors = jnp.asarray(rng.normal(size=(4, 4))), jnp.asarray(rng.normal(size=(4, 3)))
+    for several in [(fixed, colors), [fixed, colors, jnp.zeros((4, 0))]]:
+        out = jr.interpolate(several, fr, faces, perspective=False)
+        assert isinstance(out, tuple) and len(out) == len(several)
+        for part, attributes in zip(out, several):
+            np.testing.assert_array_equal(part, jr.interpolate(attributes, fr, faces, perspective=False))
+    weight = jnp.asarray(rng.normal(size=(*RES, 3)))
+    hit = fr.triangle_id >= 0
+    corners = jnp.asarray(faces)[jnp.where(hit, fr.triangle_id, 0)]
+    ours = jax.grad(lambda c: jnp.sum(jnp.sin(jr.interpolate((fixed, c), fr, faces)[1]) * weight))(colors)
+    plain = jax.grad(lambda c: jnp.sum(jnp.sin(jnp.where(hit[..., None], jnp.einsum("hwk,hwkc->hwc", fr.bary, c[corners]), 0)) * weight))(colors)
+    np.testing.assert_allclose(ours, plain, rtol=1e-10, atol=1e-10)
+    assert float(jnp.abs(ours).max()) > 0
+    with pytest.raises(ValueError, match="attributes"):
+        jr.interpolate((fixed, colors[:3]), fr, faces)
+    with pytest.raises(ValueError, match="attributes"):
+        jr.interpolate([], fr, faces)
