@@ -6,7 +6,7 @@ memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2. P
 compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vertex colours and the
 light position), peak resident memory. Each configuration runs twice, each time in a process of its
 own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
-`malloc`, whose per-call page faults cost XLA:CPU up to a quarter of the time. Peers, when
+`malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time. Peers, when
 installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
 per-vertex colours, depth test and readback) and jaxrenderer (its Gouraud shader, in the virtual
 environment `--jaxrenderer-python`, which needs an old jax; `experiments/peers/jaxrenderer_peer.py`).

@@ -55,7 +55,7 @@ def interpolate(
     return out if several else out[0]
 
 
-def _widths_to_splits(parts) -> list[int]:
+def _split_points(parts) -> list[int]:
     """Where the channels of `parts` end in their concatenation, but the last."""
     return [int(n) for n in np.cumsum([a.shape[1] for a in parts])[:-1]]
 
@@ -66,7 +66,7 @@ def _blend(parts: tuple[Float[Array, "V _"], ...], corners: Int[Array, "H W 3"],
     Computed once into memory (all parts in one pass): fused into each of its consumers (a shader's
     slices, say), it would be recomputed."""
     values = computed_once(_blend_values, corners, jnp.concatenate(parts, axis=1), corners, bary, hit)
-    return tuple(jnp.split(values, _widths_to_splits(parts), axis=-1))
+    return tuple(jnp.split(values, _split_points(parts), axis=-1))
 
 
 def _blend_values(attributes, corners, bary, hit):
@@ -88,7 +88,7 @@ def _blend_jvp(primals, tangents):
     if not isinstance(d_bary, SymbolicZero):
         values = jnp.concatenate(parts, axis=1)[corners]
         d_values = sum(d * values[..., k, :] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
-        d_outs = [a + b for a, b in zip(d_outs, jnp.split(d_values, _widths_to_splits(parts), axis=-1))]
+        d_outs = [a + b for a, b in zip(d_outs, jnp.split(d_values, _split_points(parts), axis=-1))]
     # Background pixels gather from, and in the gradient scatter to, no vertex: scattered to the vertices
     # of triangle 0, their zeros would queue up on the same few memory words.
     num = parts[0].shape[0]

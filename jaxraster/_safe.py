@@ -48,10 +48,7 @@ def _sum_last(x: Float[Array, "... D"]) -> Float[Array, "... 1"]:
     """Sum over the last axis, written out: XLA on CPU reduces over a short last axis many times slower.
     Split, not sliced: in the gradient the parts are concatenated, where slices would be padded."""
     parts = jnp.split(x, x.shape[-1], axis=-1)
-    total = parts[0]
-    for part in parts[1:]:
-        total = total + part
-    return total
+    return sum(parts[1:], parts[0])
 
 
 def _inverse_norm(v: Float[Array, "... D"]) -> Float[Array, "... 1"]:
