@@ -76,32 +76,43 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # respect to colours only, say) XLA would evaluate this setup at compile time, very slowly.
     tri_clip = jax.lax.optimization_barrier(tri_clip)
     clipping = needs_clipping(tri_clip, resolution)
-    polygons, count = jax.lax.cond(clipping, lambda t: clip_polygons(t, resolution), unclipped_polygons, tri_clip)
-    window = computed_once(lambda p: _window(p[..., :4], resolution), count, polygons)
 
-    def setup(k):  # fan slot k of every polygon: (F, ...) rows
-        clip, win, valid = fan_corners(polygons[..., :4], k), fan_corners(window, k), k + 2 < count
+    def fan_setup(clip, win, valid):  # (F, 3, 4) clip-space corners, (F, 3, 3) their window: (F, ...) rows
         ndc_x = safe_div(clip[..., 0], clip[..., 3])
         ndc_y = safe_div(clip[..., 1], clip[..., 3])
         x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
         edges, area_sign = setup_edges(x, y)
+        # Each corner compared: a reduction over the 3 corners would be a slow kernel of its own.
         on_screen = (
-            (jnp.max(x, axis=1) >= 0)
-            & (jnp.min(x, axis=1) <= SUBPIXEL * w)
-            & (jnp.max(y, axis=1) >= 0)
-            & (jnp.min(y, axis=1) <= SUBPIXEL * h)
+            ((x[:, 0] >= 0) | (x[:, 1] >= 0) | (x[:, 2] >= 0))
+            & ((x[:, 0] <= SUBPIXEL * w) | (x[:, 1] <= SUBPIXEL * w) | (x[:, 2] <= SUBPIXEL * w))
+            & ((y[:, 0] >= 0) | (y[:, 1] >= 0) | (y[:, 2] >= 0))
+            & ((y[:, 0] <= SUBPIXEL * h) | (y[:, 1] <= SUBPIXEL * h) | (y[:, 2] <= SUBPIXEL * h))
         )
         # Back faces are clockwise on screen (OpenGL's default front face is counter-clockwise).
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    # Fan slots 1 to 5 exist only where a triangle was clipped: in the common case, one slot is set up
-    # (and the setup is compiled once).
-    slots = jnp.where(clipping, MAX_SUB, 1)
-    dead = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(setup, 0))
-    slot = lambda _, k: (None, jax.lax.cond(k < slots, setup, lambda _: dead, k))
-    _, table = jax.lax.scan(slot, None, jnp.arange(MAX_SUB))
-    live, edges, plane = jax.tree.map(lambda a: a.reshape(MAX_SUB * num, *a.shape[2:]), table)
+    def clipped(t):
+        polygons, count = clip_polygons(t, resolution)
+        window = _window(polygons[..., :4], resolution)
+        slot = lambda _, k: (None, fan_setup(fan_corners(polygons[..., :4], k), fan_corners(window, k), k + 2 < count))
+        _, table = jax.lax.scan(slot, None, jnp.arange(MAX_SUB))
+        return polygons, window, jax.tree.map(lambda a: a.reshape(MAX_SUB * num, *a.shape[2:]), table)
+
+    def unclipped(t):
+        """Fan slot 0 is the triangle (the same bits as `clipped` gives it), slots 1 to 5 are dead: only
+        `F` rows are set up. Each stage in memory: fused, the window would be recomputed per column of
+        the depth plane, and the setup per column of the padded tables."""
+        window = computed_once(lambda: _window(t, resolution), t)
+        table = computed_once(lambda: fan_setup(t, window, jnp.ones(num, bool)), t)
+        dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
+        unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
+        return unclipped_polygons(t)[0], jnp.concatenate([window, unused], axis=1), jax.tree.map(dead, table)
+
+    # The polygons and their window are only read by `bary_screen` and soft coverage: where nobody
+    # reads them, they are not computed.
+    polygons, window, (live, edges, plane) = jax.lax.cond(clipping, clipped, unclipped, tri_clip)
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 

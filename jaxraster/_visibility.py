@@ -38,7 +38,7 @@ from ._coverage import (
 from ._xla import computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
-_BLOCK = (2**17, 2**19)  # candidate fragments per block of the stream resolver: H W, clipped to this
+_BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: H W, clipped to this
 _TILE = 4  # job size of the stream resolver, in pixels per side (at most 4: `tile_threshold`)
 _NONE = jnp.iinfo(jnp.int32).max
 
@@ -119,11 +119,14 @@ def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution, margin=
     side and clipped to the viewport (empty: 0 cols)."""
     h, w = resolution
     half = SUBPIXEL // 2
+    # Written out: XLA on CPU reduces over a short last axis many times slower, in kernels of their own.
+    low = lambda a: jnp.minimum(jnp.minimum(a[:, 0], a[:, 1]), a[:, 2])
+    high = lambda a: jnp.maximum(jnp.maximum(a[:, 0], a[:, 1]), a[:, 2])
     # Pixel c is a candidate when its centre 256 c + 128 lies in [min x - margin, max x + margin].
-    c0 = jnp.maximum(0, -((half - jnp.min(x, axis=1) + margin) // SUBPIXEL))
-    c1 = jnp.minimum(w - 1, (jnp.max(x, axis=1) + margin - half) // SUBPIXEL)
-    r0 = jnp.maximum(0, -((half - jnp.min(y, axis=1) + margin) // SUBPIXEL))
-    r1 = jnp.minimum(h - 1, (jnp.max(y, axis=1) + margin - half) // SUBPIXEL)
+    c0 = jnp.maximum(0, -((half - low(x) + margin) // SUBPIXEL))
+    c1 = jnp.minimum(w - 1, (high(x) + margin - half) // SUBPIXEL)
+    r0 = jnp.maximum(0, -((half - low(y) + margin) // SUBPIXEL))
+    r1 = jnp.minimum(h - 1, (high(y) + margin - half) // SUBPIXEL)
     return c0, r0, jnp.maximum(c1 - c0 + 1, 0), jnp.maximum(r1 - r0 + 1, 0)
 
 
@@ -160,17 +163,35 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
     h, w = resolution
     num = members.shape[0]
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
-    c0, r0, cols, rows = _pixel_boxes(edges.xa, edges.ya, resolution, margin)
-    tiles_x, tiles_y = -(-cols // tile), -(-rows // tile)
-    idx, n_members = compact(members & (tiles_x * tiles_y > 0))  # every member has a job
-    padding = jnp.arange(num) >= n_members
-    count = jnp.where(padding, 0, tiles_x[idx] * tiles_y[idx])  # jobs per member
-    ends = jnp.cumsum(count)
-    starts = ends - count
-    # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
     block = min(max(h * w, _BLOCK[0]), _BLOCK[1])
-    too_many = jnp.sum(count.astype(jnp.float32)) > 2.0**31 - 4 * block
-    total = eqx.error_if(ends[-1], too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
+    tris = num // slots
+
+    def enumerate_slot(k, carry):
+        """Append fan slot `k`'s members (rows `k T ..< (k + 1) T`) to the members in order, `idx`, with
+        the running count of their jobs, `ends`."""
+        idx, ends, n_members, n_jobs, n_jobs_float = carry
+        rows = lambda a: jax.lax.dynamic_slice_in_dim(a, k * tris, tris)
+        c0, r0, cols, box_rows = _pixel_boxes(rows(edges.xa), rows(edges.ya), resolution, margin)
+        tiles_x, tiles_y = -(-cols // tile), -(-box_rows // tile)
+        order, n = compact(rows(members) & (tiles_x * tiles_y > 0))  # every member has a job
+        count = jnp.where(jnp.arange(tris) >= n, 0, tiles_x[order] * tiles_y[order])  # jobs per member
+        # In bounds: before slot k come at most k T members.
+        idx = jax.lax.dynamic_update_slice(idx, order + k * tris, (n_members,))
+        ends = jax.lax.dynamic_update_slice(ends, n_jobs + jnp.cumsum(count, dtype=jnp.int32), (n_members,))
+        jobs_here = jnp.sum(count, dtype=jnp.int32), jnp.sum(count, dtype=jnp.float32)
+        return idx, ends, n_members + n, n_jobs + jobs_here[0], n_jobs_float + jobs_here[1]
+
+    # Sub-triangles are slot-major: without clipping, the rows past fan slot 0 are all dead, and only
+    # slot 0's rows are enumerated (O(F), not O(S)).
+    n_slots = jnp.where(jnp.any(members[tris:]), slots, 1) if slots > 1 else 1
+    zeros = jnp.zeros(num, jnp.int32)
+    start = (zeros, zeros, jnp.int32(0), jnp.int32(0), jnp.float32(0))
+    idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_slot, start)
+    # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
+    too_many = n_jobs_float > 2.0**31 - 4 * block
+    total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
+    ends = jnp.where(jnp.arange(num) < n_members, ends, total)
+    starts = jnp.concatenate([jnp.zeros(1, jnp.int32), ends[:-1]])
     jobs = max(1, block // tile**2)
     assert tile <= 4, "tile_threshold holds for tiles of at most 4 x 4 pixels"
     # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
@@ -179,8 +200,9 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
     step = jnp.arange(tile, dtype=jnp.int32)[None, :]
 
     def block_jobs(first):
-        """The jobs `first ..< first + jobs`: sub-triangle, pixel rows and columns, and the separable
-        terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`) and of the depth plane."""
+        """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
+        their ends, the edges' directions and thresholds at the first centre (`tile_threshold`), and
+        the depth plane."""
         # The member each job belongs to: mark the members that start inside the block, take the
         # running maximum, offset by the member open at `first`.
         open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
@@ -190,24 +212,29 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         s = idx[t]
         q = first + slot - starts[t]  # job number within its triangle
         # q <= 2^24 on every job in the frame (boxes are clipped to the viewport); padding jobs past
-        # the end may exceed it, and are masked by `ok_col`.
-        tile_row, tile_col = _divmod(q, jnp.maximum(tiles_x[s], 1))
-        col = (c0[s] + tile * tile_col)[:, None] + step  # (jobs, tile)
-        row = (r0[s] + tile * tile_row)[:, None] + step
-        ok_col = (col < (c0[s] + cols[s])[:, None]) & (first + slot < total)[:, None]
-        ok_row = row < (r0[s] + rows[s])[:, None]
+        # the end may exceed it, and are masked by `col_end`.
         e = jax.tree.map(lambda a: a[s], edges)
+        c0, r0, cols, rows = _pixel_boxes(e.xa, e.ya, resolution, margin)  # per job: no table to gather
+        tile_row, tile_col = _divmod(q, jnp.maximum(-(-cols // tile), 1))
+        col0, row0 = c0 + tile * tile_col, r0 + tile * tile_row
+        col_end = jnp.where(first + slot < total, c0 + cols, 0)
+        px0, py0 = SUBPIXEL * col0 + SUBPIXEL // 2, SUBPIXEL * row0 + SUBPIXEL // 2
         dx, dy, owns = e.dx, e.dy, e.owns
-        px0, py0 = SUBPIXEL * col[:, 0] + SUBPIXEL // 2, SUBPIXEL * row[:, 0] + SUBPIXEL // 2
-        rows_k, cols_k = [], []
-        for k in range(3):
-            threshold = tile_threshold(dx[:, k], dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], owns[:, k])
-            rows_k.append(dx[:, k, None] * step)
-            cols_k.append(threshold[:, None] + dy[:, k, None] * step)
-        plane = planes[s]
+        thresholds = [
+            tile_threshold(dx[:, k], dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], owns[:, k]) for k in range(3)
+        ]
+        return s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]
+
+    def job_terms(job):
+        """Per job, `(jobs, tile)` pixel rows and columns, whether they are in the box, and the separable
+        terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`) and of the depth plane."""
+        s, col0, row0, col_end, row_end, dx, dy, thresholds, plane = job
+        col, row = col0[:, None] + step, row0[:, None] + step
+        rows_k = [dx[:, k, None] * step for k in range(3)]
+        cols_k = [thresholds[k][:, None] + dy[:, k, None] * step for k in range(3)]
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
-        return s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row
+        return s, row, col, row < row_end[:, None], col < col_end[:, None], rows_k, cols_k, plane, dz_col, dz_row
 
     def block_candidates(job):
         """Flat `(z, pixel, rank)` of the block's candidates, `pixel = H W` where none (outside, not
@@ -238,9 +265,10 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
 
     def body(carry):
         first, zbuf, idbuf = carry
-        # Each stage computed once into memory: fused into their consumers, per-job values would be
-        # recomputed per candidate, and candidates per scatter of the merge.
-        job = computed_once(block_jobs, first, first)
+        # Each stage computed once into memory: fused into their consumers, the thresholds' exact
+        # products would be recomputed per row and column of a job, the job terms per candidate, and
+        # the candidates per scatter of the merge.
+        job = computed_once(job_terms, first, computed_once(block_jobs, first, first))
         z, pixel, rank = computed_once(block_candidates, first, job)
         return (first + jobs, *_merge(zbuf, idbuf, pixel, z, jnp.repeat(rank, tile * tile)))
 

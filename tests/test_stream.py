@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 import jaxraster as jr
+from jaxraster._clip import needs_clipping
 from jaxraster._rasterize import rasterize_reference
 from jaxraster._visibility import _BLOCK, _divmod
 
@@ -71,6 +72,23 @@ def test_full_screen_and_clipped():
     _assert_same(pos, faces, (192, 256))
     n_candidates = 192 * 256 * 3
     assert n_candidates > _BLOCK[0]  # the stream runs several blocks (of 2^17 candidates at this size)
+
+
+def test_unclipped_triangles_keep_their_bits_when_another_is_clipped():
+    """Without clipping, fan slot 0 is set up from the triangles themselves and only its rows are
+    streamed; one clipped triangle sends the whole frame through the clipping path. The other
+    triangles' fragments are the same either way, bit for bit."""
+    pos, faces = _random_soup(5, 300, 0.8, 0.08)
+    pos[:, 2] = np.clip(pos[:, 2], -0.9 * pos[:, 3], 0.9 * pos[:, 3])  # in front of the near plane
+    behind = np.array([[0, 0, -2, 1], [0.3, 0, -2, 1], [0, 0.3, -2, 1]], np.float32)  # clipped away
+    more_pos, more_faces = np.concatenate([pos, behind]), np.concatenate([faces, [[900, 901, 902]]])
+    assert not needs_clipping(jnp.asarray(pos[faces]), (48, 64))
+    assert needs_clipping(jnp.asarray(more_pos[more_faces]), (48, 64))
+    plain = _assert_same(pos, faces, (48, 64))
+    clipped = _assert_same(more_pos, more_faces, (48, 64))
+    assert (np.asarray(plain.triangle_id) >= 0).mean() > 0.3
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(clipped)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_vmap_stream():
