@@ -178,8 +178,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         # In bounds: before slot k come at most k T members.
         idx = jax.lax.dynamic_update_slice(idx, order + k * tris, (n_members,))
         ends = jax.lax.dynamic_update_slice(ends, n_jobs + jnp.cumsum(count, dtype=jnp.int32), (n_members,))
-        jobs_here = jnp.sum(count, dtype=jnp.int32), jnp.sum(count, dtype=jnp.float32)
-        return idx, ends, n_members + n, n_jobs + jobs_here[0], n_jobs_float + jobs_here[1]
+        n_jobs = n_jobs + jnp.sum(count, dtype=jnp.int32)
+        return idx, ends, n_members + n, n_jobs, n_jobs_float + jnp.sum(count, dtype=jnp.float32)
 
     # Sub-triangles are slot-major: without clipping, the rows past fan slot 0 are all dead, and only
     # slot 0's rows are enumerated (O(F), not O(S)).

@@ -81,7 +81,7 @@ def test_unclipped_triangles_keep_their_bits_when_another_is_clipped():
     pos, faces = _random_soup(5, 300, 0.8, 0.08)
     pos[:, 2] = np.clip(pos[:, 2], -0.9 * pos[:, 3], 0.9 * pos[:, 3])  # in front of the near plane
     behind = np.array([[0, 0, -2, 1], [0.3, 0, -2, 1], [0, 0.3, -2, 1]], np.float32)  # clipped away
-    more_pos, more_faces = np.concatenate([pos, behind]), np.concatenate([faces, [[900, 901, 902]]])
+    more_pos, more_faces = np.concatenate([pos, behind]), np.concatenate([faces, [len(pos) + np.arange(3)]])
     assert not needs_clipping(jnp.asarray(pos[faces]), (48, 64))
     assert needs_clipping(jnp.asarray(more_pos[more_faces]), (48, 64))
     plain = _assert_same(pos, faces, (48, 64))
