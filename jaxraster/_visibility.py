@@ -6,8 +6,9 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
   Cost O(pixels x triangles).
 - `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into 4 x 4 pixel
   jobs, enumerated as a stream and processed a fixed-size block at a time; a block is tested and
-  merged into the depth and id buffers by scatter-min. Cost O(pixels + triangles + bounding-box
-  pixels), each block O(block), memory O(pixels + triangles + block). The stream has no capacity to
+  merged into the depth and id buffers by scatter-min, a row window of 4 pixels per job row. Cost
+  O(pixels + triangles + bounding-box pixels), each block O(block), memory O(pixels + triangles +
+  block). The stream has no capacity to
   overflow: a `while_loop` runs as many blocks as the frame needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
@@ -130,17 +131,34 @@ def _pixel_boxes(x: Int[Array, "S 3"], y: Int[Array, "S 3"], resolution, margin=
     return c0, r0, jnp.maximum(c1 - c0 + 1, 0), jnp.maximum(r1 - r0 + 1, 0)
 
 
-def _merge(zbuf, idbuf, pixel, z, rank):
-    """Merge candidate fragments (flat `pixel`, `H W` for none; depth `z`; sub-triangle tie `rank`)
-    into the buffers: lexicographic minimum of (depth, rank) per pixel, whatever the visiting order."""
-    oob = zbuf.shape[0]
-    nearer = zbuf.at[pixel].min(z, mode="drop")
-    after = nearer.at[pixel].get(mode="fill", fill_value=jnp.inf)
+_WINDOWS = jax.lax.ScatterDimensionNumbers(
+    update_window_dims=(1,), inserted_window_dims=(), scatter_dims_to_operand_dims=(0,)
+)  # row windows along the last axis of the updates, one flat start index each
+_DROP = jax.lax.GatherScatterMode.FILL_OR_DROP
+
+
+def _gather_rows(buf: Array, starts: Int[Array, "N 1"], tile: int) -> Array:
+    """`(N, tile)`: the row windows of `tile` pixels at flat `starts` of `buf`; `inf` (or the
+    dtype's maximum) for a window past the end."""
+    numbers = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(), start_index_map=(0,))
+    fill = jnp.inf if jnp.issubdtype(buf.dtype, jnp.floating) else _NONE
+    return jax.lax.gather(buf, starts, numbers, (tile,), mode=_DROP, fill_value=fill)
+
+
+def _merge(zbuf, idbuf, starts, z, rank):
+    """Merge candidate fragments into the flat buffers (`H W + tile - 1` long): row windows of `tile`
+    pixels at flat `starts` (`(N, 1)`, past the end where the row has none), depths `z` (`(N, tile)`,
+    `inf` where none) and the window's sub-triangle tie rank `rank` (`(N, 1)`). Lexicographic minimum
+    of (depth, rank) per pixel, whatever the visiting order. One index per window: XLA:CPU scatters and
+    gathers a row window 2-3 times faster than its pixels one by one."""
+    tile = z.shape[1]
+    nearer = jax.lax.scatter_min(zbuf, starts, z, _WINDOWS, mode=_DROP)
+    after = _gather_rows(nearer, starts, tile)
     # A pixel whose depth improved forgets its old id; then the fragments at the new minimum depth
     # (including ties with the fragment stored before) keep the lowest rank.
     idbuf = jnp.where(nearer < zbuf, _NONE, idbuf)
-    idbuf = idbuf.at[jnp.where(z == after, pixel, oob)].min(rank, mode="drop")
-    return nearer, idbuf
+    ranks = jnp.where(z == after, rank, _NONE)
+    return nearer, jax.lax.scatter_min(idbuf, starts, ranks, _WINDOWS, mode=_DROP)
 
 
 def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, slots, floor=None, reach2=None):
@@ -253,15 +271,15 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
             near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
             z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
             inside |= near
-        z = z.reshape(-1)
-        pixel = (row[:, :, None] * w + col[:, None, :]).reshape(-1)
+        # Row windows: job row i starts at flat pixel (row0 + i) W + col0; past the end where the row is
+        # outside the box. Its pixels past the box's (or the image's) last column hold `inf`.
+        starts = jnp.where(ok_row, row * w + col[:, :1], h * w + tile).reshape(-1, 1)
         rank = _rank(s, num // slots, slots)
-        keep = inside.reshape(-1) & (z < 1)  # strictly nearer than the cleared buffer
+        keep = inside & (z < 1)  # strictly nearer than the cleared buffer
         if floor is not None:
-            z_floor = floor[0][pixel]
-            rank_floor = floor[1][pixel]
-            keep &= (z > z_floor) | ((z == z_floor) & (jnp.repeat(rank, tile * tile) > rank_floor))
-        return z, jnp.where(keep, pixel, h * w), rank
+            z_floor, rank_floor = (_gather_rows(a, starts, tile).reshape(z.shape) for a in floor)
+            keep &= (z > z_floor) | ((z == z_floor) & (rank[:, None, None] > rank_floor))
+        return jnp.where(keep, z, jnp.inf).reshape(-1, tile), starts, jnp.repeat(rank, tile)[:, None]
 
     def body(carry):
         first, zbuf, idbuf = carry
@@ -269,10 +287,16 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         # products would be recomputed per row and column of a job, the job terms per candidate, and
         # the candidates per scatter of the merge.
         job = computed_once(job_terms, first, computed_once(block_jobs, first, first))
-        z, pixel, rank = computed_once(block_candidates, first, job)
-        return (first + jobs, *_merge(zbuf, idbuf, pixel, z, jnp.repeat(rank, tile * tile)))
+        z, starts, rank = computed_once(block_candidates, first, job)
+        return (first + jobs, *_merge(zbuf, idbuf, starts, z, rank))
 
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
+
+
+def _cleared_buffers(pixels: int, dtype):
+    """Flat depth and rank buffers, cleared (depth 1, no rank), with `_TILE - 1` cells of padding at the
+    end for the last row's windows."""
+    return jnp.ones(pixels + _TILE - 1, dtype), jnp.full(pixels + _TILE - 1, _NONE, jnp.int32)
 
 
 def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):
@@ -283,8 +307,9 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     longer: one loop per size.)
     """
     h, w = resolution
-    state = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
+    state = _cleared_buffers(h * w, planes.dtype)
     _, ranks = _merge_tiles(state, live, _TILE, edges, planes, resolution, slots)
+    ranks = ranks[: h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(h, w)
 
 
@@ -299,7 +324,7 @@ def resolve_layers(
     one finds nothing. With `reach2`, fragments include soft coverage's support (`_merge_tiles`).
     """
     h, w = resolution
-    fresh = (jnp.ones(h * w, planes.dtype), jnp.full(h * w, _NONE, jnp.int32))
+    fresh = _cleared_buffers(h * w, planes.dtype)
 
     def peel(carry, _):
         floor, more = carry
@@ -310,6 +335,7 @@ def resolve_layers(
         )
         return ((z, ids), jnp.any(ids != _NONE)), ids
 
-    start = (jnp.full(h * w, -jnp.inf, planes.dtype), jnp.full(h * w, -1, jnp.int32))
+    start = (jnp.full(h * w + _TILE - 1, -jnp.inf, planes.dtype), jnp.full(h * w + _TILE - 1, -1, jnp.int32))
     _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
+    ranks = ranks[:, : h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)
