@@ -4,9 +4,9 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
 
 - `resolve_all_pairs`, the reference: every pixel against every live sub-triangle, in chunks.
   Cost O(pixels x triangles).
-- `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into 4 x 4 pixel
-  jobs, enumerated as a stream and processed a fixed-size block at a time; a block is tested and
-  merged into the depth and id buffers by scatter-min, a row window of 4 pixels per job row. Cost
+- `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into jobs of 4
+  rows by 8 columns, enumerated as a stream and processed a fixed-size block at a time; a block is
+  tested and merged into the depth and id buffers by scatter-min, a row window per job row. Cost
   O(pixels + triangles + bounding-box pixels), each block O(block), memory O(pixels + triangles +
   block). The stream has no capacity to
   overflow: a `while_loop` runs as many blocks as the frame needs.
@@ -40,7 +40,7 @@ from ._xla import computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: H W, clipped to this
-_TILE = 4  # job size of the stream resolver, in pixels per side (at most 4: `tile_threshold`)
+_JOB = (4, 8)  # job of the stream resolver: pixel rows, columns (`tile_threshold`'s bound)
 _NONE = jnp.iinfo(jnp.int32).max
 
 
@@ -161,12 +161,12 @@ def _merge(zbuf, idbuf, starts, z, rank):
     return nearer, jax.lax.scatter_min(idbuf, starts, ranks, _WINDOWS, mode=_DROP)
 
 
-def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, slots, floor=None, reach2=None):
-    """Merge the fragments of the sub-triangles in `members`, cut into `tile x tile` pixel jobs, into
+def _merge_tiles(state, members, shape: tuple[int, int], edges: Edges, planes, resolution, slots, floor=None, reach2=None):
+    """Merge the fragments of the sub-triangles in `members`, cut into `shape = (rows, columns)` pixel jobs, into
     the flat depth and rank buffers `state`.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
-    `block // tile^2` jobs per loop iteration (`block`: `H W` clipped to `_BLOCK`, as merging a block
+    `block // (rows columns)` jobs per loop iteration (`block`: `H W` clipped to `_BLOCK`, as merging a block
     costs O(block + H W)). Within a job the edge functions and the depth plane are
     separable: each edge's exact value at the job's first centre becomes an int32 threshold
     (`tile_threshold`), the depth plane's terms are formed per row and per column, and each candidate
@@ -179,6 +179,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
     point nearest to the centre.
     """
     h, w = resolution
+    tile_h, tile_w = shape
     num = members.shape[0]
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
     block = min(max(h * w, _BLOCK[0]), _BLOCK[1])
@@ -190,7 +191,7 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         idx, ends, n_members, n_jobs, n_jobs_float = carry
         rows = lambda a: jax.lax.dynamic_slice_in_dim(a, k * tris, tris)
         c0, r0, cols, box_rows = _pixel_boxes(rows(edges.xa), rows(edges.ya), resolution, margin)
-        tiles_x, tiles_y = -(-cols // tile), -(-box_rows // tile)
+        tiles_x, tiles_y = -(-cols // tile_w), -(-box_rows // tile_h)
         order, n = compact(rows(members) & (tiles_x * tiles_y > 0))  # every member has a job
         count = jnp.where(jnp.arange(tris) >= n, 0, tiles_x[order] * tiles_y[order])  # jobs per member
         # In bounds: before slot k come at most k T members.
@@ -210,12 +211,12 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
     total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
     ends = jnp.where(jnp.arange(num) < n_members, ends, total)
     starts = jnp.concatenate([jnp.zeros(1, jnp.int32), ends[:-1]])
-    jobs = max(1, block // tile**2)
-    assert tile <= 4, "tile_threshold holds for tiles of at most 4 x 4 pixels"
+    jobs = max(1, block // (tile_h * tile_w))
+    assert tile_h <= 4 and tile_h + tile_w <= 12, "tile_threshold holds for i <= 3 rows, i + j <= 10 steps"
     # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
     starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
     slot = jnp.arange(jobs, dtype=jnp.int32)
-    step = jnp.arange(tile, dtype=jnp.int32)[None, :]
+    step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in shape)
 
     def block_jobs(first):
         """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
@@ -233,8 +234,8 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         # the end may exceed it, and are masked by `col_end`.
         e = jax.tree.map(lambda a: a[s], edges)
         c0, r0, cols, rows = _pixel_boxes(e.xa, e.ya, resolution, margin)  # per job: no table to gather
-        tile_row, tile_col = _divmod(q, jnp.maximum(-(-cols // tile), 1))
-        col0, row0 = c0 + tile * tile_col, r0 + tile * tile_row
+        tile_row, tile_col = _divmod(q, jnp.maximum(-(-cols // tile_w), 1))
+        col0, row0 = c0 + tile_w * tile_col, r0 + tile_h * tile_row
         col_end = jnp.where(first + slot < total, c0 + cols, 0)
         px0, py0 = SUBPIXEL * col0 + SUBPIXEL // 2, SUBPIXEL * row0 + SUBPIXEL // 2
         dx, dy, owns = e.dx, e.dy, e.owns
@@ -244,12 +245,13 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
         return s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]
 
     def job_terms(job):
-        """Per job, `(jobs, tile)` pixel rows and columns, whether they are in the box, and the separable
-        terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`) and of the depth plane."""
+        """Per job, its `(jobs, tile_h)` pixel rows and `(jobs, tile_w)` columns, whether they are in the
+        box, and the separable terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`, from
+        `dx i - dy j > T`; `T` on the shorter side, in int32 range) and of the depth plane."""
         s, col0, row0, col_end, row_end, dx, dy, thresholds, plane = job
-        col, row = col0[:, None] + step, row0[:, None] + step
-        rows_k = [dx[:, k, None] * step for k in range(3)]
-        cols_k = [thresholds[k][:, None] + dy[:, k, None] * step for k in range(3)]
+        col, row = col0[:, None] + step_c, row0[:, None] + step_r
+        rows_k = [dx[:, k, None] * step_r - thresholds[k][:, None] for k in range(3)]
+        cols_k = [dy[:, k, None] * step_c for k in range(3)]
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
         return s, row, col, row < row_end[:, None], col < col_end[:, None], rows_k, cols_k, plane, dz_col, dz_row
@@ -273,13 +275,13 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
             inside |= near
         # Row windows: job row i starts at flat pixel (row0 + i) W + col0; past the end where the row is
         # outside the box. Its pixels past the box's (or the image's) last column hold `inf`.
-        starts = jnp.where(ok_row, row * w + col[:, :1], h * w + tile).reshape(-1, 1)
+        starts = jnp.where(ok_row, row * w + col[:, :1], h * w + tile_w).reshape(-1, 1)
         rank = _rank(s, num // slots, slots)
         keep = inside & (z < 1)  # strictly nearer than the cleared buffer
         if floor is not None:
-            z_floor, rank_floor = (_gather_rows(a, starts, tile).reshape(z.shape) for a in floor)
+            z_floor, rank_floor = (_gather_rows(a, starts, tile_w).reshape(z.shape) for a in floor)
             keep &= (z > z_floor) | ((z == z_floor) & (rank[:, None, None] > rank_floor))
-        return jnp.where(keep, z, jnp.inf).reshape(-1, tile), starts, jnp.repeat(rank, tile)[:, None]
+        return jnp.where(keep, z, jnp.inf).reshape(-1, tile_w), starts, jnp.repeat(rank, tile_h)[:, None]
 
     def body(carry):
         first, zbuf, idbuf = carry
@@ -294,21 +296,21 @@ def _merge_tiles(state, members, tile: int, edges: Edges, planes, resolution, sl
 
 
 def _cleared_buffers(pixels: int, dtype):
-    """Flat depth and rank buffers, cleared (depth 1, no rank), with `_TILE - 1` cells of padding at the
-    end for the last row's windows."""
-    return jnp.ones(pixels + _TILE - 1, dtype), jnp.full(pixels + _TILE - 1, _NONE, jnp.int32)
+    """Flat depth and rank buffers, cleared (depth 1, no rank), with `_JOB[1] - 1` cells of padding at
+    the end for the last row's windows."""
+    return jnp.ones(pixels + _JOB[1] - 1, dtype), jnp.full(pixels + _JOB[1] - 1, _NONE, jnp.int32)
 
 
 def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):
     """Stream resolver: `(H, W)` int32 winning sub-triangle per pixel, `-1` where none.
 
-    Every live sub-triangle's pixel bounding box is cut into `_TILE x _TILE` jobs. (Several job sizes,
+    Every live sub-triangle's pixel bounding box is cut into `_JOB` jobs. (Several job sizes,
     each in a loop of its own, waste fewer candidates but measured slower here and compile far
     longer: one loop per size.)
     """
     h, w = resolution
     state = _cleared_buffers(h * w, planes.dtype)
-    _, ranks = _merge_tiles(state, live, _TILE, edges, planes, resolution, slots)
+    _, ranks = _merge_tiles(state, live, _JOB, edges, planes, resolution, slots)
     ranks = ranks[: h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(h, w)
 
@@ -330,12 +332,12 @@ def resolve_layers(
         floor, more = carry
         z, ids = jax.lax.cond(
             more,
-            lambda: _merge_tiles(fresh, live, _TILE, edges, planes, resolution, slots, floor, reach2),
+            lambda: _merge_tiles(fresh, live, _JOB, edges, planes, resolution, slots, floor, reach2),
             lambda: fresh,
         )
         return ((z, ids), jnp.any(ids != _NONE)), ids
 
-    start = (jnp.full(h * w + _TILE - 1, -jnp.inf, planes.dtype), jnp.full(h * w + _TILE - 1, -1, jnp.int32))
+    start = (jnp.full(h * w + _JOB[1] - 1, -jnp.inf, planes.dtype), jnp.full(h * w + _JOB[1] - 1, -1, jnp.int32))
     _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
     ranks = ranks[:, : h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)

@@ -196,8 +196,10 @@ def test_exact_at_large_resolution(resolution):
 
 def test_tile_threshold_matches_exact_edge_function():
     """The stream resolver's one-comparison edge test equals the exact integer edge function (Python
-    ints) at the 4 x 4 centres of a tile, for coordinates across the whole guard band and for ties."""
+    ints) at every centre of a job, for coordinates across the whole guard band and for ties; its
+    int32 terms do not overflow."""
     from jaxraster._coverage import _UNIT_BOUND, tile_threshold
+    from jaxraster._visibility import _JOB
 
     rng = np.random.default_rng(7)
     n = 20000
@@ -209,7 +211,7 @@ def test_tile_threshold_matches_exact_edge_function():
     # A quarter lie exactly on the edge at some centre of the tile (E = 0 there): the tie rule decides.
     tie = rng.random(n) < 0.25
     k = rng.integers(-2**18, 2**18, n)
-    i0, j0 = rng.integers(0, 4, n), rng.integers(0, 4, n)
+    i0, j0 = rng.integers(0, _JOB[0], n), rng.integers(0, _JOB[1], n)
     oy = np.where(tie, k * dy - 256 * i0, oy)  # E = dx (oy + 256 i0) - dy (ox + 256 j0) = 0
     ox = np.where(tie, k * dx - 256 * j0, ox)
     keep = (np.abs(ox) <= 2**27) & (np.abs(oy) <= 2**27)
@@ -217,9 +219,11 @@ def test_tile_threshold_matches_exact_edge_function():
     owns = rng.random(dx.size) < 0.5
     as32 = lambda a: jnp.asarray(a, jnp.int32)
     t = np.asarray(tile_threshold(as32(dx), as32(dy), as32(ox), as32(oy), jnp.asarray(owns))).astype(np.int64)
-    for i in range(4):
-        for j in range(4):
+    for i in range(_JOB[0]):
+        for j in range(_JOB[1]):
             exact = [int(a) * (int(c) + 256 * i) - int(b) * (int(d) + 256 * j) for a, b, c, d in zip(dx, dy, oy, ox)]
             exact = np.array([e > 0 or (e == 0 and o) for e, o in zip(exact, owns)])
-            np.testing.assert_array_equal(dx * i - dy * j > t, exact, err_msg=f"centre ({i}, {j})")
+            row_term, col_term = dx * i - t, dy * j  # the stream's terms: `rows_k > cols_k`
+            assert np.all(np.abs(row_term) < 2**31) and np.all(np.abs(col_term) < 2**31)
+            np.testing.assert_array_equal(row_term > col_term, exact, err_msg=f"centre ({i}, {j})")
     assert tie.sum() > 1000
