@@ -39,7 +39,7 @@ from ._coverage import (
 from ._xla import computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
-_BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: H W, clipped to this
+_BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: 2 H W, clipped to this
 _JOB = (4, 8)  # job of the stream resolver: pixel rows, columns (`tile_threshold`'s bound)
 _NONE = jnp.iinfo(jnp.int32).max
 
@@ -166,9 +166,8 @@ def _merge_tiles(state, members, shape: tuple[int, int], edges: Edges, planes, r
     the flat depth and rank buffers `state`.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
-    `block // (rows columns)` jobs per loop iteration (`block`: `H W` clipped to `_BLOCK`, as merging a block
-    costs O(block + H W)). Within a job the edge functions and the depth plane are
-    separable: each edge's exact value at the job's first centre becomes an int32 threshold
+    `block // (rows columns)` jobs per loop iteration (`block`: `2 H W` clipped to `_BLOCK`, as merging
+    a block costs O(block + H W)). Within a job the edge functions and the depth plane are separable: each edge's exact value at the job's first centre becomes an int32 threshold
     (`tile_threshold`), the depth plane's terms are formed per row and per column, and each candidate
     costs three int32 comparisons and two additions.
 
@@ -182,7 +181,7 @@ def _merge_tiles(state, members, shape: tuple[int, int], edges: Edges, planes, r
     tile_h, tile_w = shape
     num = members.shape[0]
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
-    block = min(max(h * w, _BLOCK[0]), _BLOCK[1])
+    block = min(max(2 * h * w, _BLOCK[0]), _BLOCK[1])
     tris = num // slots
 
     def enumerate_slot(k, carry):
