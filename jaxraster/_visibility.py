@@ -167,9 +167,10 @@ def _merge_tiles(state, members, shape: tuple[int, int], edges: Edges, planes, r
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
     `block // (rows columns)` jobs per loop iteration (`block`: `2 H W` clipped to `_BLOCK`, as merging
-    a block costs O(block + H W)). Within a job the edge functions and the depth plane are separable: each edge's exact value at the job's first centre becomes an int32 threshold
-    (`tile_threshold`), the depth plane's terms are formed per row and per column, and each candidate
-    costs three int32 comparisons and two additions.
+    a block costs O(block + H W)). Within a job the edge functions and the depth plane are separable:
+    each edge's exact value at the job's first centre becomes an int32 threshold (`tile_threshold`),
+    the depth plane's terms are formed per row and per column, and each candidate costs three int32
+    comparisons and two additions.
 
     With `floor` (flat depth and rank buffers of a previous layer), only fragments whose key
     (depth, rank) is lexicographically greater than the pixel's floor count: the next layer. With
