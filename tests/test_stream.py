@@ -39,6 +39,15 @@ def test_random_soups(size):
     _assert_same(pos, faces, (45, 61))
 
 
+@pytest.mark.parametrize("resolution", [(1, 1), (3, 5), (2, 9), (9, 2), (6, 17)])
+def test_tiny_and_odd_resolutions(resolution):
+    """Rows shorter than a job's row window, and widths that no job divides: the windows of the last
+    row run into the buffers' padding, and those of a short row into the next rows."""
+    pos, faces = _random_soup(3, 60, 1.0, 0.6)
+    frags = _assert_same(pos, faces, resolution)
+    assert (np.asarray(frags.triangle_id) >= 0).any()
+
+
 def test_duplicates_and_ties():
     """Duplicated triangles (exact depth ties) and constant-depth layers: lower id wins in both."""
     pos, faces = _random_soup(7, 80, 1.0, 0.4)
