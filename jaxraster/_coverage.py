@@ -134,8 +134,8 @@ def tile_threshold(
     `(ox, oy) = p0 - a` is the offset of the tile's first centre `p0` from the edge's start `a`. The centre
     `i` rows below and `j` columns right of `p0` has `E = E(p0) + 256 (dx i - dy j)`, so it is covered
     (`E > 0`, or `E = 0` on an owned edge) exactly when `dx i - dy j > T = floor((-E(p0) - owns) / 256)`.
-    `T` is clamped to about `+-1.5 2^30`, which changes no comparison for `i, j >= 0`, `i + j <= 8`
-    (`|dx i - dy j| <= 8 2^27 = 2^30`), and leaves `dx i - T` in int32 range for `i <= 3`.
+    `T` is clamped to about `+-1.5 2^30`, which changes no comparison for `i, j >= 0`, `i + j <= 10`
+    (`|dx i - dy j| <= 10 2^27 = 1.25 2^30`), and leaves `dx i - T` in int32 range for `i <= 3`.
     """
     h1, l1 = mul_exact(dx, oy)
     h2, l2 = mul_exact(dy, ox)

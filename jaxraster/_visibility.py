@@ -8,8 +8,8 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
   rows by 8 columns, enumerated as a stream and processed a fixed-size block at a time; a block is
   tested and merged into the depth and id buffers by scatter-min, a row window per job row. Cost
   O(pixels + triangles + bounding-box pixels), each block O(block), memory O(pixels + triangles +
-  block). The stream has no capacity to
-  overflow: a `while_loop` runs as many blocks as the frame needs.
+  block). The stream has no capacity to overflow: a `while_loop` runs as many blocks as the frame
+  needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
 centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank,
@@ -161,9 +161,11 @@ def _merge(zbuf, idbuf, starts, z, rank):
     return nearer, jax.lax.scatter_min(idbuf, starts, ranks, _WINDOWS, mode=_DROP)
 
 
-def _merge_tiles(state, members, shape: tuple[int, int], edges: Edges, planes, resolution, slots, floor=None, reach2=None):
-    """Merge the fragments of the sub-triangles in `members`, cut into `shape = (rows, columns)` pixel jobs, into
-    the flat depth and rank buffers `state`.
+def _merge_tiles(
+    state, members, shape: tuple[int, int], edges: Edges, planes, resolution, slots, floor=None, reach2=None
+):
+    """Merge the fragments of the sub-triangles in `members`, cut into jobs of `shape = (rows, columns)`
+    pixels, into the flat depth and rank buffers `state`.
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
     `block // (rows columns)` jobs per loop iteration (`block`: `2 H W` clipped to `_BLOCK`, as merging
