@@ -161,11 +161,9 @@ def _merge(zbuf, idbuf, starts, z, rank):
     return nearer, jax.lax.scatter_min(idbuf, starts, ranks, _WINDOWS, mode=_DROP)
 
 
-def _merge_tiles(
-    state, members, shape: tuple[int, int], edges: Edges, planes, resolution, slots, floor=None, reach2=None
-):
-    """Merge the fragments of the sub-triangles in `members`, cut into jobs of `shape = (rows, columns)`
-    pixels, into the flat depth and rank buffers `state`.
+def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=None, reach2=None):
+    """Merge the fragments of the sub-triangles in `members`, cut into jobs of `_JOB = (rows, columns)`
+    pixels, into the flat depth and rank buffers `state` (`_buffers`).
 
     Jobs are enumerated as a stream (a triangle whose bounding box spans n tiles contributes n jobs),
     `block // (rows columns)` jobs per loop iteration (`block`: `2 H W` clipped to `_BLOCK`, as merging
@@ -181,7 +179,7 @@ def _merge_tiles(
     point nearest to the centre.
     """
     h, w = resolution
-    tile_h, tile_w = shape
+    tile_h, tile_w = _JOB
     num = members.shape[0]
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
     block = min(max(2 * h * w, _BLOCK[0]), _BLOCK[1])
@@ -218,7 +216,7 @@ def _merge_tiles(
     # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
     starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
     slot = jnp.arange(jobs, dtype=jnp.int32)
-    step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in shape)
+    step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)
 
     def block_jobs(first):
         """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
@@ -259,8 +257,9 @@ def _merge_tiles(
         return s, row, col, row < row_end[:, None], col < col_end[:, None], rows_k, cols_k, plane, dz_col, dz_row
 
     def block_candidates(job):
-        """Flat `(z, pixel, rank)` of the block's candidates, `pixel = H W` where none (outside, not
-        nearer than the cleared buffer, or not behind the floor); `rank` per job."""
+        """The block's candidates as row windows (`_merge`): depths `(jobs tile_h, tile_w)`, `inf` where
+        none (outside, not nearer than the cleared buffer, or not behind the floor); flat starts and
+        ranks `(jobs tile_h, 1)`."""
         s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row = job
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
@@ -297,10 +296,10 @@ def _merge_tiles(
     return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
 
 
-def _cleared_buffers(pixels: int, dtype):
-    """Flat depth and rank buffers, cleared (depth 1, no rank), with `_JOB[1] - 1` cells of padding at
-    the end for the last row's windows."""
-    return jnp.ones(pixels + _JOB[1] - 1, dtype), jnp.full(pixels + _JOB[1] - 1, _NONE, jnp.int32)
+def _buffers(pixels: int, dtype, depth=1, rank=_NONE):
+    """Flat depth and rank buffers filled with `depth` and `rank` (default: cleared), with `_JOB[1] - 1`
+    cells of padding at the end for the last row's windows."""
+    return jnp.full(pixels + _JOB[1] - 1, depth, dtype), jnp.full(pixels + _JOB[1] - 1, rank, jnp.int32)
 
 
 def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):
@@ -311,8 +310,7 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     longer: one loop per size.)
     """
     h, w = resolution
-    state = _cleared_buffers(h * w, planes.dtype)
-    _, ranks = _merge_tiles(state, live, _JOB, edges, planes, resolution, slots)
+    _, ranks = _merge_tiles(_buffers(h * w, planes.dtype), live, edges, planes, resolution, slots)
     ranks = ranks[: h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(h, w)
 
@@ -328,18 +326,18 @@ def resolve_layers(
     one finds nothing. With `reach2`, fragments include soft coverage's support (`_merge_tiles`).
     """
     h, w = resolution
-    fresh = _cleared_buffers(h * w, planes.dtype)
+    fresh = _buffers(h * w, planes.dtype)
 
     def peel(carry, _):
         floor, more = carry
         z, ids = jax.lax.cond(
             more,
-            lambda: _merge_tiles(fresh, live, _JOB, edges, planes, resolution, slots, floor, reach2),
+            lambda: _merge_tiles(fresh, live, edges, planes, resolution, slots, floor, reach2),
             lambda: fresh,
         )
         return ((z, ids), jnp.any(ids != _NONE)), ids
 
-    start = (jnp.full(h * w + _JOB[1] - 1, -jnp.inf, planes.dtype), jnp.full(h * w + _JOB[1] - 1, -1, jnp.int32))
+    start = _buffers(h * w, planes.dtype, -jnp.inf, -1)  # below every fragment's key
     _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
     ranks = ranks[:, : h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)
