@@ -7,8 +7,9 @@ compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vert
 light position), peak resident memory. Each configuration runs twice, each time in a process of its
 own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
 `malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time. Peers, when
-installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL,
-per-vertex colours, depth test and readback) and jaxrenderer (its Gouraud shader, in the virtual
+installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL: the
+same frame, diffuse shading per fragment, depth test and readback, checked against jaxraster's image;
+and per-vertex colours only, the cheaper frame of earlier runs) and jaxrenderer (its Gouraud shader, in the virtual
 environment `--jaxrenderer-python`, which needs an old jax; `experiments/peers/jaxrenderer_peer.py`).
 jaxrenderer costs O(pixels x faces): it runs only where pixels x faces <= `--jaxrenderer-max-work`,
 under a timeout. Writes results.json and results.md.
@@ -59,9 +60,9 @@ def scene(kind: str):
     return pos, faces, colors, vp
 
 
-def run_one(kind: str, size: int, repeats: int, reuse: bool) -> dict:
+def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None) -> dict:
     """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
-    glibc's default `malloc`."""
+    glibc's default `malloc`; save the forward image (H, W, 3) to `image_path` if given."""
     import jax
     import jax.numpy as jnp
 
@@ -112,6 +113,8 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool) -> dict:
     jax.block_until_ready(vjp(*args[1:]))
     vjp_compile_s = time.perf_counter() - t0
     bwd = median_ms(vjp, *args[1:])
+    if image_path is not None:
+        np.save(image_path, np.asarray(image))
     frags = jax.jit(lambda p: jr.rasterize(p, faces, resolution=resolution))(
         jnp.concatenate([args[0], jnp.ones_like(args[0][:, :1])], 1) @ jnp.asarray(vp).T)
     return {
@@ -123,8 +126,25 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool) -> dict:
     }
 
 
-def run_llvmpipe(kind: str, size: int, repeats: int):
-    """The same frame (per-vertex colours, depth test, readback) on Mesa's llvmpipe, or None."""
+# jaxraster's forward frame in GLSL: perspective-correct normal, position and colour, diffuse per fragment.
+_GL_DIFFUSE = ("""#version 330
+uniform mat4 vp; in vec3 p; in vec3 n; in vec3 c; out vec3 v_n; out vec3 v_p; out vec3 v_c;
+void main() { gl_Position = vp * vec4(p, 1.0); v_n = n; v_p = p; v_c = c; }""", """#version 330
+uniform vec3 light; in vec3 v_n; in vec3 v_p; in vec3 v_c; out vec4 f;
+void main() {
+    float d = 0.1 + 0.9 * clamp(dot(normalize(v_n), normalize(light - v_p)), 0.0, 1.0);
+    f = vec4(v_c * d, 1.0);
+}""", "3f 3f 3f", ("p", "n", "c"))
+# The cheaper frame of earlier benchmarks: per-vertex colours, no lighting.
+_GL_COLOUR = ("""#version 330
+uniform mat4 vp; in vec3 p; in vec3 c; out vec3 v_c; void main() { gl_Position = vp * vec4(p, 1.0); v_c = c; }""",
+              "#version 330\nin vec3 v_c; out vec4 f; void main() { f = vec4(v_c, 1.0); }", "3f 12x 3f", ("p", "c"))
+
+
+def run_llvmpipe(kind: str, size: int, repeats: int, reference: Path | None = None):
+    """jaxraster's forward frame on Mesa's llvmpipe (the same diffuse shading per fragment, depth test,
+    8-bit readback), and the cheaper frame of per-vertex colours only; or None. With `reference`
+    (jaxraster's image), the share of pixels whose 8-bit values agree within 1 in every channel."""
     try:
         import moderngl
     except ImportError:
@@ -135,33 +155,38 @@ def run_llvmpipe(kind: str, size: int, repeats: int):
     except Exception as err:  # no EGL / llvmpipe on this machine
         print(f"  llvmpipe unavailable: {err}", file=sys.stderr)
         return None
-    prog = ctx.program(
-        vertex_shader="#version 330\nuniform mat4 vp; in vec3 p; in vec3 c; out vec3 v_c;"
-        "void main(){ gl_Position = vp * vec4(p, 1.0); v_c = c; }",
-        fragment_shader="#version 330\nin vec3 v_c; out vec4 f; void main(){ f = vec4(v_c, 1.0); }",
-    )
-    prog["vp"].write(vp.T.astype("f4").tobytes())
-    vbo = ctx.buffer(np.concatenate([pos, colors], 1).astype("f4").tobytes())
+    normals = pos / np.maximum(np.linalg.norm(pos, axis=1, keepdims=True), 1e-30)
+    vbo = ctx.buffer(np.concatenate([pos, normals, colors], 1).astype("f4").tobytes())
     ibo = ctx.buffer(faces.astype("i4").tobytes())
-    vao = ctx.vertex_array(prog, [(vbo, "3f 3f", "p", "c")], ibo)
     fbo = ctx.framebuffer(ctx.renderbuffer((size, size)), ctx.depth_renderbuffer((size, size)))
     fbo.use()
-    ctx.enable(moderngl.DEPTH_TEST)
+    ctx.enable(moderngl.DEPTH_TEST)  # GL_LESS: strictly nearer wins, as in jaxraster
+    out = {"renderer": ctx.info["GL_RENDERER"]}
+    for name, (vertex, fragment, layout, attributes) in (("forward_ms", _GL_DIFFUSE), ("colour_only_ms", _GL_COLOUR)):
+        prog = ctx.program(vertex_shader=vertex, fragment_shader=fragment)
+        prog["vp"].write(vp.T.astype("f4").tobytes())
+        if "light" in prog:
+            prog["light"].value = (2.0, 3.0, 4.0)
+        vao = ctx.vertex_array(prog, [(vbo, layout, *attributes)], ibo)
 
-    def frame():
-        fbo.clear(0, 0, 0, 1, depth=1.0)
-        vao.render()
-        return fbo.read(components=3)
+        def frame():
+            fbo.clear(0, 0, 0, 1, depth=1.0)
+            vao.render()
+            return fbo.read(components=3)
 
-    frame()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        frame()
-        times.append(time.perf_counter() - t0)
-    renderer = ctx.info["GL_RENDERER"]
+        image = frame()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            frame()
+            times.append(time.perf_counter() - t0)
+        out[name] = 1e3 * float(np.median(times))
+        if name == "forward_ms" and reference is not None and reference.exists():
+            gl = np.frombuffer(image, np.uint8).reshape(size, size, 3)[::-1].astype(int)  # GL row 0: bottom
+            ours = np.round(np.clip(np.load(reference), 0, 1) * 255).astype(int)
+            out["agree"] = float((np.abs(gl - ours).max(-1) <= 1).mean())
     ctx.release()
-    return {"forward_ms": 1e3 * float(np.median(times)), "renderer": renderer}
+    return out
 
 
 def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: float, timeout_s: float):
@@ -199,20 +224,23 @@ def main():
     parser.add_argument("--jaxrenderer-max-work", type=float, default=4e8, help="max pixels x faces")
     parser.add_argument("--jaxrenderer-timeout", type=float, default=300.0, help="seconds per config")
     parser.add_argument("--one", nargs=3, metavar=("KIND", "SIZE", "MALLOC"), help=argparse.SUPPRESS)
+    parser.add_argument("--image", type=Path, help=argparse.SUPPRESS)  # with --one: save the forward image
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats, args.one[2] == "reuse")))
+        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats, args.one[2] == "reuse", args.image)))
         return
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for size in args.sizes:
         for kind in args.kinds:
-            one = lambda malloc: json.loads(subprocess.run(
-                [sys.executable, __file__, "--one", kind, str(size), malloc, "--repeats", str(args.repeats)],
+            image = args.out / f"image_{kind}_{size}.npy"
+            one = lambda malloc, *more: json.loads(subprocess.run(
+                [sys.executable, __file__, "--one", kind, str(size), malloc, "--repeats", str(args.repeats), *more],
                 capture_output=True, text=True, check=True).stdout.splitlines()[-1])
-            row, default = one("reuse"), one("default")
+            row, default = one("reuse", "--image", str(image)), one("default")
             row["default_malloc"] = {k: default[k] for k in ("forward_ms", "vjp_ms", "peak_rss_mib")}
-            row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats)
+            row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats, image)
+            image.unlink(missing_ok=True)
             row["jaxrenderer"] = run_jaxrenderer(kind, size, args.repeats, args.jaxrenderer_python,
                                                  args.jaxrenderer_max_work, args.jaxrenderer_timeout)
             rows.append(row)
@@ -243,19 +271,24 @@ def _ratio(peer, row):
 
 def markdown(rows, machine) -> str:
     head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | default malloc: forward / VJP ms "
-            "| llvmpipe ms (ratio) | jaxrenderer ms (ratio) |\n|---|---|---|---|---|---|---|---|---|---|\n")
+            "| llvmpipe ms (ratio) | llvmpipe agrees | llvmpipe, colours only | jaxrenderer ms (ratio) |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
-        d = r["default_malloc"]
+        d, gl = r["default_malloc"], r["llvmpipe"] or {}
+        agree = f"{100 * gl['agree']:.2f}%" if "agree" in gl else "-"
+        colour_only = _ratio({"forward_ms": gl["colour_only_ms"]}, r) if "colour_only_ms" in gl else "-"
         lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
                      f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {d['forward_ms']:.2f} / {d['vjp_ms']:.2f} "
-                     f"| {_ratio(r['llvmpipe'], r)} | {_ratio(r.get('jaxrenderer'), r)} |")
+                     f"| {_ratio(r['llvmpipe'], r)} | {agree} | {colour_only} | {_ratio(r.get('jaxrenderer'), r)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
     note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. jaxraster and jaxrenderer with "
             "`reuse_freed_memory` (its malloc settings), except the default-malloc column. Ratio = peer time / "
-            "jaxraster time (above 1: jaxraster is faster). jaxrenderer "
-            + (", ".join(why) if why else "ran everywhere") + ".\n")
+            "jaxraster time (above 1: jaxraster is faster). llvmpipe renders jaxraster's frame (diffuse shading "
+            "per fragment); *agrees*: the share of pixels whose 8-bit colour is within 1 of jaxraster's in every "
+            "channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
+            "jaxrenderer (its Gouraud shader) " + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
 
 
