@@ -8,9 +8,10 @@ light position), peak resident memory. Each configuration runs twice, each time 
 own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
 `malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time. Peers, when
 installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL: the
-same frame, diffuse shading per fragment, depth test and readback, checked against jaxraster's image;
-and per-vertex colours only, the cheaper frame of earlier runs) and jaxrenderer (its Gouraud shader, in the virtual
+same frame, diffuse shading per fragment, depth test and readback; and per-vertex colours only, the
+cheaper frame of earlier runs) and jaxrenderer (the same frame, a shader on its API, in the virtual
 environment `--jaxrenderer-python`, which needs an old jax; `experiments/peers/jaxrenderer_peer.py`).
+Each peer's image is checked against jaxraster's: the share of pixels within 1/255 in every channel.
 jaxrenderer costs O(pixels x faces): it runs only where pixels x faces <= `--jaxrenderer-max-work`,
 under a timeout. Writes results.json and results.md.
 """
@@ -141,6 +142,15 @@ uniform mat4 vp; in vec3 p; in vec3 c; out vec3 v_c; void main() { gl_Position =
               "#version 330\nin vec3 v_c; out vec4 f; void main() { f = vec4(v_c, 1.0); }", "3f 12x 3f", ("p", "c"))
 
 
+def _agreement(image: np.ndarray, reference: Path | None):
+    """Share of pixels of `image` (H, W, 3, in [0, 1] or 8-bit) whose 8-bit colour is within 1 of
+    jaxraster's saved image in every channel (NaN counts as disagreeing), or None without one."""
+    if reference is None or not reference.exists():
+        return None
+    to_8bit = lambda a: np.round(np.clip(a, 0, 1) * 255) if a.dtype != np.uint8 else a.astype(float)
+    return float((np.abs(to_8bit(image) - to_8bit(np.load(reference))).max(-1) <= 1).mean())
+
+
 def run_llvmpipe(kind: str, size: int, repeats: int, reference: Path | None = None):
     """jaxraster's forward frame on Mesa's llvmpipe (the same diffuse shading per fragment, depth test,
     8-bit readback), and the cheaper frame of per-vertex colours only; or None. With `reference`
@@ -181,37 +191,38 @@ def run_llvmpipe(kind: str, size: int, repeats: int, reference: Path | None = No
             frame()
             times.append(time.perf_counter() - t0)
         out[name] = 1e3 * float(np.median(times))
-        if name == "forward_ms" and reference is not None and reference.exists():
-            gl = np.frombuffer(image, np.uint8).reshape(size, size, 3)[::-1].astype(int)  # GL row 0: bottom
-            ours = np.round(np.clip(np.load(reference), 0, 1) * 255).astype(int)
-            out["agree"] = float((np.abs(gl - ours).max(-1) <= 1).mean())
+        if name == "forward_ms":
+            out["agree"] = _agreement(np.frombuffer(image, np.uint8).reshape(size, size, 3)[::-1], reference)  # GL: y up
     ctx.release()
     return out
 
 
-def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: float, timeout_s: float):
-    """The same frame through jaxrenderer's Gouraud shader in its own environment, or None if absent."""
+def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: float, timeout_s: float,
+                    reference: Path | None = None):
+    """jaxraster's frame through jaxrenderer (`peers/jaxrenderer_peer.py`'s diffuse shader per fragment)
+    in its own environment, with its agreement with `reference` (`_agreement`); or None if absent."""
     if not python.exists():
         return None
     pos, faces, colors, vp = scene(kind)
     if size * size * len(faces) > max_work:
         return {"status": "skipped", "why": f"pixels x faces > {max_work:.0e}"}
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "scene.npz"
+        path, image = Path(tmp) / "scene.npz", Path(tmp) / "image.npy"
         np.savez(path, pos=pos, faces=faces, colors=colors, view=np.eye(4, dtype=np.float32), proj=vp,
                  size=size, repeats=repeats)
         limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # fail, not swap
         try:
-            done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path)], cwd=tmp,
-                                  capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit, check=False,
-                                  env={**os.environ, **REUSE_FREED_MEMORY})
+            done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path), "--image", str(image)],
+                                  cwd=tmp, capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit,
+                                  check=False, env={**os.environ, **REUSE_FREED_MEMORY})
         except subprocess.TimeoutExpired:
             return {"status": "timeout", "why": f"over {timeout_s:.0f} s"}
+        agree = _agreement(np.load(image), reference) if done.returncode == 0 else None
     if done.returncode != 0:
         oom = done.returncode == -9 or any(m in done.stderr for m in ("RESOURCE_EXHAUSTED", "MemoryError", "bad_alloc"))
         print(f"  jaxrenderer failed: {done.stderr[-500:]}", file=sys.stderr)
         return {"status": "OOM" if oom else "error", "why": done.stderr[-200:]}
-    return {"status": "ok", **json.loads(done.stdout.splitlines()[-1])}
+    return {"status": "ok", **json.loads(done.stdout.splitlines()[-1]), "agree": agree}
 
 
 def main():
@@ -240,9 +251,9 @@ def main():
             row, default = one("reuse", "--image", str(image)), one("default")
             row["default_malloc"] = {k: default[k] for k in ("forward_ms", "vjp_ms", "peak_rss_mib")}
             row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats, image)
-            image.unlink(missing_ok=True)
             row["jaxrenderer"] = run_jaxrenderer(kind, size, args.repeats, args.jaxrenderer_python,
-                                                 args.jaxrenderer_max_work, args.jaxrenderer_timeout)
+                                                 args.jaxrenderer_max_work, args.jaxrenderer_timeout, image)
+            image.unlink(missing_ok=True)
             rows.append(row)
             print(f"{kind:6s} {size:5d}^2 F={row['faces']:6d}  compile {row['compile_s']:.2f}s  "
                   f"fwd {row['forward_ms']:8.2f} ms  vjp {row['vjp_ms']:8.2f} ms  peak {row['peak_rss_mib']:.0f} MiB  "
@@ -271,16 +282,17 @@ def _ratio(peer, row):
 
 def markdown(rows, machine) -> str:
     head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | default malloc: forward / VJP ms "
-            "| llvmpipe ms (ratio) | llvmpipe agrees | llvmpipe, colours only | jaxrenderer ms (ratio) |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "| llvmpipe ms (ratio) | llvmpipe agrees | llvmpipe, colours only | jaxrenderer ms (ratio) "
+            "| jaxrenderer agrees |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
-        d, gl = r["default_malloc"], r["llvmpipe"] or {}
-        agree = f"{100 * gl['agree']:.2f}%" if "agree" in gl else "-"
+        d, gl, jr = r["default_malloc"], r["llvmpipe"] or {}, r.get("jaxrenderer") or {}
+        share = lambda peer: f"{100 * peer['agree']:.2f}%" if peer.get("agree") is not None else "-"
         colour_only = _ratio({"forward_ms": gl["colour_only_ms"]}, r) if "colour_only_ms" in gl else "-"
         lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
                      f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {d['forward_ms']:.2f} / {d['vjp_ms']:.2f} "
-                     f"| {_ratio(r['llvmpipe'], r)} | {agree} | {colour_only} | {_ratio(r.get('jaxrenderer'), r)} |")
+                     f"| {_ratio(r['llvmpipe'], r)} | {share(gl)} | {colour_only} | {_ratio(r.get('jaxrenderer'), r)} "
+                     f"| {share(jr)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
     note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. jaxraster and jaxrenderer with "
@@ -288,7 +300,8 @@ def markdown(rows, machine) -> str:
             "jaxraster time (above 1: jaxraster is faster). llvmpipe renders jaxraster's frame (diffuse shading "
             "per fragment); *agrees*: the share of pixels whose 8-bit colour is within 1 of jaxraster's in every "
             "channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
-            "jaxrenderer (its Gouraud shader) " + (", ".join(why) if why else "ran everywhere") + ".\n")
+            "jaxrenderer renders jaxraster's frame too (a shader of `peers/jaxrenderer_peer.py`); it "
+            + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
 
 
