@@ -300,7 +300,7 @@ def markdown(rows, machine) -> str:
             "jaxraster time (above 1: jaxraster is faster). llvmpipe renders jaxraster's frame (diffuse shading "
             "per fragment); *agrees*: the share of pixels whose 8-bit colour is within 1 of jaxraster's in every "
             "channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
-            "jaxrenderer renders jaxraster's frame too (a shader of `peers/jaxrenderer_peer.py`); it "
+            "jaxrenderer renders jaxraster's frame too (a shader of `peers/jaxrenderer_peer.py`); jaxrenderer "
             + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
 
