@@ -34,6 +34,7 @@ RESOLUTIONS = [256, 512, 1024]
 PEERS = Path(__file__).parent / "peers"
 # jaxrenderer runs on XLA:CPU too: the same malloc settings as `jaxraster.reuse_freed_memory`.
 REUSE_FREED_MEMORY = {"MALLOC_MMAP_THRESHOLD_": str(2**30), "MALLOC_TRIM_THRESHOLD_": str(2**30)}
+LIGHT = (2.0, 3.0, 4.0)  # the point light of every renderer's frame, world space
 
 
 def scene(kind: str):
@@ -96,7 +97,7 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | 
     forward = jax.jit(shade)
     loss = lambda c, light: jnp.mean((shade(jnp.asarray(pos), c, light) - target) ** 2)
     vjp = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    args = (jnp.asarray(pos), jnp.asarray(colors), jnp.array([2.0, 3.0, 4.0]))
+    args = (jnp.asarray(pos), jnp.asarray(colors), jnp.array(LIGHT))
 
     def median_ms(fn, *a):
         times = []
@@ -176,7 +177,7 @@ def run_llvmpipe(kind: str, size: int, repeats: int, reference: Path | None = No
         prog = ctx.program(vertex_shader=vertex, fragment_shader=fragment)
         prog["vp"].write(vp.T.astype("f4").tobytes())
         if "light" in prog:
-            prog["light"].value = (2.0, 3.0, 4.0)
+            prog["light"].value = LIGHT
         vao = ctx.vertex_array(prog, [(vbo, layout, *attributes)], ibo)
 
         def frame():
@@ -209,7 +210,7 @@ def run_jaxrenderer(kind: str, size: int, repeats: int, python: Path, max_work: 
     with tempfile.TemporaryDirectory() as tmp:
         path, image = Path(tmp) / "scene.npz", Path(tmp) / "image.npy"
         np.savez(path, pos=pos, faces=faces, colors=colors, view=np.eye(4, dtype=np.float32), proj=vp,
-                 size=size, repeats=repeats)
+                 light=np.array(LIGHT, np.float32), size=size, repeats=repeats)
         limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (8 << 30, 8 << 30))  # fail, not swap
         try:
             done = subprocess.run([str(python), str(PEERS / "jaxrenderer_peer.py"), str(path), "--image", str(image)],

@@ -5,9 +5,9 @@ Run with the Python of a virtual environment that has jaxrenderer and its old ja
     /opt/jr-venv/bin/python experiments/peers/jaxrenderer_peer.py SCENE.npz [gouraud]
 
 `SCENE.npz` holds `pos (V, 3)`, `faces (F, 3)`, `colors (V, 3)`, `view (4, 4)`, `proj (4, 4)` (float32,
-int32), `size` and `repeats`. The frame, at `size x size`, jit-compiled once, is by default
+int32), `light (3,)`, `size` and `repeats`. The frame, at `size x size`, jit-compiled once, is by default
 jaxraster's: normal, world position and colour interpolated perspective-correct, and the diffuse
-shading of `bench_raster.py` per fragment with the point light at (2, 3, 4), both windings drawn
+shading of `bench_raster.py` per fragment with the point light at `light`, both windings drawn
 (`DiffuseShader` below, written on jaxrenderer's `Shader` API). With `gouraud`, it is jaxrenderer's own
 Gouraud shader (lighting per vertex by a directional light, back faces discarded), the cheaper frame of
 earlier runs. Prints one JSON line: `compile_s`, `forward_ms` (median of `repeats`, or of as many runs
@@ -18,12 +18,11 @@ image (H, W, 3), row 0 at the top.
 import json
 import sys
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from typing import NamedTuple
-
 from renderer import Buffers, Camera, LightSource, render
 from renderer.geometry import normalise, to_homogeneous
 from renderer.shader import PerFragment, PerVertex, Shader
@@ -87,7 +86,7 @@ def main(path: str, gouraud: bool = False, image: str | None = None):
         light = LightSource(direction=jnp.array([0.3, 0.4, 1.0]), colour=jnp.ones(3))
         shader, extra = GouraudShader, lambda p, c: GouraudExtraInput(position=p, colour=c, normal=normals, light=light)
     else:
-        light = jnp.array([2.0, 3.0, 4.0])
+        light = jnp.asarray(data["light"])
         shader, extra = DiffuseShader, lambda p, c: DiffuseInput(position=p, normal=normals, colour=c, light=light)
 
     @jax.jit
