@@ -6,14 +6,15 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
   Cost O(pixels x triangles).
 - `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into jobs of 4
   rows by 8 columns, enumerated as a stream and processed a fixed-size block at a time; a block is
-  tested and merged into the depth and id buffers by scatter-min, a row window per job row. Cost
+  tested and merged into the depth and id buffers by scatter-min, a row window per job row. The
+  stream runs in decreasing rank, so that a merge never has to forget a pixel's old id. Cost
   O(pixels + triangles + bounding-box pixels), each block O(block), memory O(pixels + triangles +
   block). The stream has no capacity to overflow: a `while_loop` runs as many blocks as the frame
   needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
-centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank,
-independent of the order in which fragments are visited. Sub-triangles come slot-major, `slots` fan
+centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank.
+Sub-triangles come slot-major, `slots` fan
 triangles per triangle (sub-triangle `s` is slot `s // T` of triangle `s % T`, `T = S / slots`), and the
 rank orders them by triangle, then slot: `rank(s) = (s % T) slots + s // T`.
 """
@@ -148,16 +149,14 @@ def _gather_rows(buf: Array, starts: Int[Array, "N 1"], tile: int) -> Array:
 def _merge(zbuf, idbuf, starts, z, rank):
     """Merge candidate fragments into the flat buffers (`H W + tile - 1` long): row windows of `tile`
     pixels at flat `starts` (`(N, 1)`, past the end where the row has none), depths `z` (`(N, tile)`,
-    `inf` where none) and the window's sub-triangle tie rank `rank` (`(N, 1)`). Lexicographic minimum
-    of (depth, rank) per pixel, whatever the visiting order. One index per window: XLA:CPU scatters and
-    gathers a row window 2-3 times faster than its pixels one by one."""
+    `inf` where none) and the window's sub-triangle tie rank `rank` (`(N, 1)`), lower than the rank of
+    every fragment merged before (the stream comes in decreasing rank). Lexicographic minimum of
+    (depth, rank) per pixel: the fragments at the pixel's new minimum depth keep the lowest rank, and
+    beat the fragment stored before at that depth, of a higher rank. One index per window: XLA:CPU
+    scatters and gathers a row window 2-3 times faster than its pixels one by one."""
     tile = z.shape[1]
     nearer = jax.lax.scatter_min(zbuf, starts, z, _WINDOWS, mode=_DROP)
-    after = _gather_rows(nearer, starts, tile)
-    # A pixel whose depth improved forgets its old id; then the fragments at the new minimum depth
-    # (including ties with the fragment stored before) keep the lowest rank.
-    idbuf = jnp.where(nearer < zbuf, _NONE, idbuf)
-    ranks = jnp.where(z == after, rank, _NONE)
+    ranks = jnp.where(z == _gather_rows(nearer, starts, tile), rank, _NONE)
     return nearer, jax.lax.scatter_min(idbuf, starts, ranks, _WINDOWS, mode=_DROP)
 
 
@@ -185,27 +184,31 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     block = min(max(2 * h * w, _BLOCK[0]), _BLOCK[1])
     tris = num // slots
 
-    def enumerate_slot(k, carry):
-        """Append fan slot `k`'s members (rows `k T ..< (k + 1) T`) to the members in order, `idx`, with
-        the running count of their jobs, `ends`."""
+    # Without clipping, the rows past fan slot 0 are all dead, and only slot 0's rows are enumerated
+    # (O(F), not O(S)): `n` slots per triangle.
+    n_slots = jnp.where(jnp.any(members[tris:]), slots, 1) if slots > 1 else 1
+
+    def enumerate_chunk(c, carry):
+        """Append the members among the sub-triangles of rank order `p` in `(n - 1 - c) T ..< (n - c) T`
+        (`p = triangle n + slot`), in decreasing `p`, to the members in order, `idx`, with the running
+        count of their jobs, `ends`."""
         idx, ends, n_members, n_jobs, n_jobs_float = carry
-        rows = lambda a: jax.lax.dynamic_slice_in_dim(a, k * tris, tris)
-        c0, r0, cols, box_rows = _pixel_boxes(rows(edges.xa), rows(edges.ya), resolution, margin)
+        p = ((n_slots - c) * tris - 1 - jnp.arange(tris)).astype(jnp.int32)
+        by = jnp.int32(slots)  # a constant divisor: no division instruction
+        s = jnp.where(n_slots == 1, p, jax.lax.rem(p, by) * tris + jax.lax.div(p, by))
+        c0, r0, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
         tiles_x, tiles_y = -(-cols // tile_w), -(-box_rows // tile_h)
-        order, n = compact(rows(members) & (tiles_x * tiles_y > 0))  # every member has a job
+        order, n = compact(members[s] & (tiles_x * tiles_y > 0))  # every member has a job
         count = jnp.where(jnp.arange(tris) >= n, 0, tiles_x[order] * tiles_y[order])  # jobs per member
-        # In bounds: before slot k come at most k T members.
-        idx = jax.lax.dynamic_update_slice(idx, order + k * tris, (n_members,))
+        # In bounds: before chunk c come at most c T members.
+        idx = jax.lax.dynamic_update_slice(idx, s[order], (n_members,))
         ends = jax.lax.dynamic_update_slice(ends, n_jobs + jnp.cumsum(count, dtype=jnp.int32), (n_members,))
         n_jobs = n_jobs + jnp.sum(count, dtype=jnp.int32)
         return idx, ends, n_members + n, n_jobs, n_jobs_float + jnp.sum(count, dtype=jnp.float32)
 
-    # Sub-triangles are slot-major: without clipping, the rows past fan slot 0 are all dead, and only
-    # slot 0's rows are enumerated (O(F), not O(S)).
-    n_slots = jnp.where(jnp.any(members[tris:]), slots, 1) if slots > 1 else 1
     zeros = jnp.zeros(num, jnp.int32)
     start = (zeros, zeros, jnp.int32(0), jnp.int32(0), jnp.float32(0))
-    idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_slot, start)
+    idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_chunk, start)
     # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
     too_many = n_jobs_float > 2.0**31 - 4 * block
     total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
@@ -286,10 +289,10 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
 
     def body(carry):
         first, zbuf, idbuf = carry
-        # Each stage computed once into memory: fused into their consumers, the thresholds' exact
-        # products would be recomputed per row and column of a job, the job terms per candidate, and
-        # the candidates per scatter of the merge.
-        job = computed_once(job_terms, first, computed_once(block_jobs, first, first))
+        # Two stages computed once into memory: fused into their consumers, the thresholds' exact
+        # products would be recomputed per row and column of a job, and the candidates per scatter of
+        # the merge. (The job terms are cheap: recomputed per candidate, they cost no more.)
+        job = job_terms(computed_once(block_jobs, first, first))
         z, starts, rank = computed_once(block_candidates, first, job)
         return (first + jobs, *_merge(zbuf, idbuf, starts, z, rank))
 

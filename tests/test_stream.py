@@ -57,6 +57,25 @@ def test_duplicates_and_ties():
     _assert_same(pos, faces, (40, 40))
 
 
+def test_clipped_fans_in_rank_order_over_many_blocks():
+    """The stream runs in decreasing rank (triangle, then fan slot). A far clipped triangle (id 0) whose
+    two fan triangles are both on screen, a nearer screen-filling quad (ids 1, 2) that hides part of
+    it, the triangle twice more (ids 3, 4: exact ties) and four screen-filling triangles far behind
+    (ids 5 to 8), several blocks of candidates that the stream meets between fan slots of the same
+    triangles: the lowest id wins the ties, the quad wins where it is nearer."""
+    # Crosses the near plane; its far part, where the quad is nearer, is fan slot 1.
+    wall = np.array([[0.1, 0.8, -3, 1], [-1, -0.5, 0.9, 1], [1, -0.6, 0.9, 1]], np.float32)
+    quad = np.array([[-1, -1, 0.6, 1], [1, -1, 0.6, 1], [1, 1, 0.6, 1], [-1, 1, 0.6, 1]], np.float32)
+    pos = np.concatenate([wall, quad, quad * np.array([1, 1, 1.5, 1], np.float32)])
+    halves = [[3, 4, 5], [3, 5, 6]]
+    faces = np.array([[0, 1, 2], *halves, [0, 1, 2], [0, 1, 2], *(np.array(halves * 2) + 4)])
+    _, count = jr._clip.clip_polygons(jnp.asarray(pos[faces]), (192, 256))
+    assert int(count[0]) == 4  # a fan of two sub-triangles
+    ids = np.asarray(_assert_same(pos, faces, (192, 256)).triangle_id)
+    assert (ids == 0).sum() > 5000 and (ids == 1).sum() > 5000 and np.isin(ids, [0, 1, 2]).all()
+    assert 192 * 256 * 4 > _BLOCK[0]  # the far triangles' boxes alone fill more than a block
+
+
 def test_mesh_many_blocks_and_culling():
     """A 5k-face sphere: more candidates than one stream block."""
     mesh = trimesh.creation.icosphere(subdivisions=4)
