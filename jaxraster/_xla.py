@@ -24,11 +24,19 @@ def computed_once(fn, key: Array, *args) -> PyTree[Array]:
     cannot merge the branch into the surrounding code.
     """
     b = jnp.ravel(key)[0] != 0
+    shapes = []
+
+    def once(*a):
+        out = fn(*a)
+        shapes.append(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), out))
+        return out
 
     def zeros(*a):
-        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *a))
+        # `cond` traces the true branch first: its shapes, without tracing `fn` a second time.
+        out = shapes[0] if shapes else jax.eval_shape(fn, *a)
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out)
 
-    return jax.lax.cond(b | ~b, fn, zeros, *args)
+    return jax.lax.cond(b | ~b, once, zeros, *args)
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters

@@ -21,3 +21,16 @@ def test_computed_once_is_the_function_for_any_key(key):
     np.testing.assert_allclose(g, 2 * jnp.sin(x) * y**2 * jnp.cos(x), rtol=1e-6)
     _, t = jax.jvp(lambda x: computed_once(fn, jnp.array([key]), x, y)[0], (x,), (jnp.ones(7),))
     np.testing.assert_allclose(t, jnp.cos(x) * y, rtol=1e-6)
+
+
+def test_computed_once_traces_the_function_once():
+    """Tracing costs compile time: the `cond`'s zeros branch takes the shapes of the traced function."""
+    calls = []
+
+    def fn(x):
+        calls.append(None)
+        return {"a": jnp.sin(x), "b": (x > 0).astype(jnp.int32)}
+
+    out = jax.jit(lambda x: computed_once(fn, x, x))(jnp.linspace(-1, 1, 5))
+    assert len(calls) == 1
+    np.testing.assert_array_equal(out["b"], [0, 0, 0, 1, 1])
