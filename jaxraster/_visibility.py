@@ -197,14 +197,19 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         by = jnp.int32(slots)  # a constant divisor: no division instruction
         s = jnp.where(n_slots == 1, p, jax.lax.rem(p, by) * tris + jax.lax.div(p, by))
         c0, r0, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
-        tiles_x, tiles_y = -(-cols // tile_w), -(-box_rows // tile_h)
-        order, n = compact(members[s] & (tiles_x * tiles_y > 0))  # every member has a job
-        count = jnp.where(jnp.arange(tris) >= n, 0, tiles_x[order] * tiles_y[order])  # jobs per member
+        tiles = -(-cols // tile_w) * -(-box_rows // tile_h)
+        member = members[s] & (tiles > 0)  # every member has a job
+        count = jnp.where(member, tiles, 0)  # jobs per member
+        # One running sum for both the members' places and their jobs' ends (each sum is a chain of
+        # kernels), and the members moved to their places in one scatter.
+        place, end = jnp.cumsum(jnp.stack([member.astype(jnp.int32), count]), axis=1, dtype=jnp.int32)
+        rows = jnp.zeros((tris, 2), jnp.int32).at[jnp.where(member, place - 1, tris)].set(
+            jnp.stack([s, n_jobs + end], axis=1), mode="drop")
         # In bounds: before chunk c come at most c T members.
-        idx = jax.lax.dynamic_update_slice(idx, s[order], (n_members,))
-        ends = jax.lax.dynamic_update_slice(ends, n_jobs + jnp.cumsum(count, dtype=jnp.int32), (n_members,))
-        n_jobs = n_jobs + jnp.sum(count, dtype=jnp.int32)
-        return idx, ends, n_members + n, n_jobs, n_jobs_float + jnp.sum(count, dtype=jnp.float32)
+        idx = jax.lax.dynamic_update_slice(idx, rows[:, 0], (n_members,))
+        ends = jax.lax.dynamic_update_slice(ends, rows[:, 1], (n_members,))
+        n_float = jnp.sum(count, dtype=jnp.float32)
+        return idx, ends, n_members + place[-1], n_jobs + end[-1], n_jobs_float + n_float
 
     zeros = jnp.zeros(num, jnp.int32)
     start = (zeros, zeros, jnp.int32(0), jnp.int32(0), jnp.float32(0))
