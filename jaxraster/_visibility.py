@@ -14,9 +14,9 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
 
 The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
 centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank.
-Sub-triangles come slot-major, `slots` fan
-triangles per triangle (sub-triangle `s` is slot `s // T` of triangle `s % T`, `T = S / slots`), and the
-rank orders them by triangle, then slot: `rank(s) = (s % T) slots + s // T`.
+Sub-triangles come slot-major, `slots` fan triangles per triangle (sub-triangle `s` is slot `s // T`
+of triangle `s % T`, `T = S / slots`), and the rank orders them by triangle, then slot:
+`rank(s) = (s % T) slots + s // T`.
 """
 
 import equinox as eqx
@@ -196,7 +196,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         p = ((n_slots - c) * tris - 1 - jnp.arange(tris)).astype(jnp.int32)
         by = jnp.int32(slots)  # a constant divisor: no division instruction
         s = jnp.where(n_slots == 1, p, jax.lax.rem(p, by) * tris + jax.lax.div(p, by))
-        c0, r0, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
+        _, _, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
         tiles = -(-cols // tile_w) * -(-box_rows // tile_h)
         member = members[s] & (tiles > 0)  # every member has a job
         count = jnp.where(member, tiles, 0)  # jobs per member
