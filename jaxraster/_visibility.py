@@ -194,8 +194,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         count of their jobs, `ends`."""
         idx, ends, n_members, n_jobs, n_jobs_float = carry
         p = ((n_slots - c) * tris - 1 - jnp.arange(tris)).astype(jnp.int32)
-        by = jnp.int32(slots)  # a constant divisor: no division instruction
-        s = jnp.where(n_slots == 1, p, jax.lax.rem(p, by) * tris + jax.lax.div(p, by))
+        s = jnp.where(n_slots == 1, p, _unrank(p, tris, slots))  # with all slots, p is the rank
         _, _, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
         tiles = -(-cols // tile_w) * -(-box_rows // tile_h)
         member = members[s] & (tiles > 0)  # every member has a job
