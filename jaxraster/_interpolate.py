@@ -49,9 +49,8 @@ def interpolate(
     faces = check_faces(faces)
     tid = fragments.triangle_id
     hit = tid >= 0
-    corners = faces[jnp.where(hit, tid, 0)]  # (H, W, 3) vertex indices
     bary = fragments.bary if perspective else fragments.bary_screen
-    out = _blend(tuple(a.astype(dtype) for a in parts), corners, bary.astype(dtype), hit)
+    out = _blend(tuple(a.astype(dtype) for a in parts), faces, jnp.where(hit, tid, 0), bary.astype(dtype), hit)
     return out if several else out[0]
 
 
@@ -61,18 +60,24 @@ def _split_points(parts) -> list[int]:
 
 
 @jax.custom_jvp
-def _blend(parts: tuple[Float[Array, "V _"], ...], corners: Int[Array, "H W 3"], bary: Float[Array, "H W 3"], hit):
-    """`sum_k bary[..., k] part[corners[..., k]]` where `hit`, else 0, for each part: `(H, W, C_i)`.
+def _blend(parts: tuple[Float[Array, "V _"], ...], faces, tid, bary: Float[Array, "H W 3"], hit):
+    """`sum_k bary[..., k] part[faces[tid, k]]` where `hit`, else 0, for each part: `(H, W, C_i)`.
     Computed once into memory (all parts in one pass): fused into each of its consumers (a shader's
     slices, say), it would be recomputed."""
-    values = computed_once(_blend_values, corners, jnp.concatenate(parts, axis=1), corners, bary, hit)
+    values = computed_once(_blend_values, tid, jnp.concatenate(parts, axis=1), faces, tid, bary, hit)
     return tuple(jnp.split(values, _split_points(parts), axis=-1))
 
 
-def _blend_values(attributes, corners, bary, hit):
-    values = attributes[corners]  # (H, W, 3, C)
+def _corners(faces, tid):
+    """The three `(H, W)` vertex indices of triangles `tid`, one column at a time: XLA:CPU gathers rows
+    of 3 many times slower than scalars, and these fuse into their consumers."""
+    return [faces[:, k][tid] for k in range(3)]
+
+
+def _blend_values(attributes, faces, tid, bary, hit):
+    values = [attributes[c] for c in _corners(faces, tid)]  # (H, W, C) each
     # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
-    out = bary[..., 0:1] * values[..., 0, :] + bary[..., 1:2] * values[..., 1, :] + bary[..., 2:3] * values[..., 2, :]
+    out = bary[..., 0:1] * values[0] + bary[..., 1:2] * values[1] + bary[..., 2:3] * values[2]
     return jnp.where(hit[..., None], out, 0)
 
 
@@ -81,18 +86,19 @@ def _blend_jvp(primals, tangents):
     transpose (the gradient) is then one scalar scatter-add per channel and corner, many times faster on
     CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is. Parts without a
     tangent cost nothing."""
-    parts, corners, bary, hit = primals
-    d_parts, _, d_bary, _ = tangents
-    outs = _blend(parts, corners, bary, hit)
+    parts, faces, tid, bary, hit = primals
+    d_parts, _, _, d_bary, _ = tangents
+    outs = _blend(parts, faces, tid, bary, hit)
+    corners = _corners(faces, tid)
     d_outs = [jnp.zeros_like(out) for out in outs]
     if not isinstance(d_bary, SymbolicZero):
-        values = jnp.concatenate(parts, axis=1)[corners]
-        d_values = sum(d * values[..., k, :] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
+        attributes = jnp.concatenate(parts, axis=1)
+        d_values = sum(d * attributes[corners[k]] for k, d in enumerate(jnp.split(d_bary, 3, axis=-1)))
         d_outs = [a + b for a, b in zip(d_outs, jnp.split(d_values, _split_points(parts), axis=-1))]
     # Background pixels gather from, and in the gradient scatter to, no vertex: scattered to the vertices
     # of triangle 0, their zeros would queue up on the same few memory words.
     num = parts[0].shape[0]
-    vertex = [jnp.where(hit, corners[..., k], num) for k in range(3)]
+    vertex = [jnp.where(hit, c, num) for c in corners]
     gather = lambda column, k: column.at[vertex[k]].get(mode="fill", fill_value=0)
     for i, d_part in enumerate(d_parts):
         if isinstance(d_part, SymbolicZero) or d_part.shape[1] == 0:
@@ -102,7 +108,7 @@ def _blend_jvp(primals, tangents):
         channels = jnp.split(d_part, d_part.shape[1], axis=1)
         columns = [sum(bary[..., k] * gather(channel[:, 0], k) for k in range(3)) for channel in channels]
         # Channels first and in memory: the gradient's columns are contiguous and computed once.
-        d_outs[i] = d_outs[i] + jnp.moveaxis(computed_once(jnp.stack, corners, columns), 0, -1)
+        d_outs[i] = d_outs[i] + jnp.moveaxis(computed_once(jnp.stack, tid, columns), 0, -1)
     return outs, tuple(jnp.where(hit[..., None], d, 0) for d in d_outs)
 
 

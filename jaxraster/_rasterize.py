@@ -147,7 +147,7 @@ def _fragments(
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
     cofactors = computed_once(_cofactors, sub_id, tri)
-    lam = [xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]
+    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri)
     total = lam[0] + lam[1] + lam[2]
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
