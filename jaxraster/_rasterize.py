@@ -141,7 +141,7 @@ def _fragments(
     s = jnp.where(hit, sub_id, 0)
     f, _ = triangle_and_slot(s, tri_clip.shape[0])
     xc, yc = pixel_centres(resolution, tri_clip.dtype)
-    xn, yn = (2 / w) * xc - 1, 1 - (2 / h) * yc  # NDC of pixel centres
+    xn, yn = (2 * xc - w) / w, (h - 2 * yc) / h  # NDC of pixel centres, correctly rounded
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
     # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles

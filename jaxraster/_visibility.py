@@ -6,11 +6,11 @@ Two resolvers give identical results (the tests hold them to it, bit for bit):
   Cost O(pixels x triangles).
 - `resolve_stream`, the default: each live sub-triangle's pixel bounding box is cut into jobs of 4
   rows by 8 columns, enumerated as a stream and processed a fixed-size block at a time; a block is
-  tested and merged into the depth and id buffers by scatter-min, a row window per job row. The
-  stream runs in decreasing rank, so that a merge never has to forget a pixel's old id. Cost
-  O(pixels + triangles + bounding-box pixels), each block O(block), memory O(pixels + triangles +
-  block). The stream has no capacity to overflow: a `while_loop` runs as many blocks as the frame
-  needs.
+  tested and merged into the depth and id buffers by integer scatter-min (depths as `depth_key`s), a
+  row window per job row. The stream runs in decreasing rank, so that a merge never has to forget a
+  pixel's old id. Cost O(pixels + triangles + bounding-box pixels), each block O(block), memory
+  O(pixels + triangles + block). The stream has no capacity to overflow: a `while_loop` runs as many
+  blocks as the frame needs.
 
 The winner of a pixel is the lexicographic minimum of (depth, rank) over the fragments covering its
 centre with depth < 1 (the cleared buffer): strictly nearer wins, exact ties keep the lower rank.
@@ -138,22 +138,31 @@ _WINDOWS = jax.lax.ScatterDimensionNumbers(
 _DROP = jax.lax.GatherScatterMode.FILL_OR_DROP
 
 
-def _gather_rows(buf: Array, starts: Int[Array, "N 1"], tile: int) -> Array:
-    """`(N, tile)`: the row windows of `tile` pixels at flat `starts` of `buf`; `inf` (or the
-    dtype's maximum) for a window past the end."""
+def _gather_rows(buf: Int[Array, " P"], starts: Int[Array, "N 1"], tile: int) -> Int[Array, "N tile"]:
+    """`(N, tile)`: the row windows of `tile` pixels at flat `starts` of `buf`; the dtype's maximum for
+    a window past the end."""
     numbers = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(), start_index_map=(0,))
-    fill = jnp.inf if jnp.issubdtype(buf.dtype, jnp.floating) else _NONE
+    fill = jnp.iinfo(buf.dtype).max
     return jax.lax.gather(buf, starts, numbers, (tile,), mode=_DROP, fill_value=fill)
+
+
+def depth_key(z: Float[Array, "*N"]) -> Int[Array, "*N"]:
+    """Depths `z >= 0` (or `inf`) as integers of the same order, their bits (int32 for float32, int64
+    for float64): an integer scatter-min is several times faster than a float one on CPU. `-0.0` maps
+    to `+0.0`'s key; a negative key (from `-inf`, say) is below every depth's."""
+    bits = jax.lax.bitcast_convert_type(z, jnp.int32 if z.dtype.itemsize == 4 else jnp.int64)
+    return jnp.maximum(bits, 0)
 
 
 def _merge(zbuf, idbuf, starts, z, rank):
     """Merge candidate fragments into the flat buffers (`H W + tile - 1` long): row windows of `tile`
-    pixels at flat `starts` (`(N, 1)`, past the end where the row has none), depths `z` (`(N, tile)`,
-    `inf` where none) and the window's sub-triangle tie rank `rank` (`(N, 1)`), lower than the rank of
-    every fragment merged before (the stream comes in decreasing rank). Lexicographic minimum of
-    (depth, rank) per pixel: the fragments at the pixel's new minimum depth keep the lowest rank, and
-    beat the fragment stored before at that depth, of a higher rank. One index per window: XLA:CPU
-    scatters and gathers a row window 2-3 times faster than its pixels one by one."""
+    pixels at flat `starts` (`(N, 1)`, past the end where the row has none), depth keys `z` (`(N,
+    tile)`, `depth_key`; that of `inf` where none) and the window's sub-triangle tie rank `rank` (`(N,
+    1)`), lower than the rank of every fragment merged before (the stream comes in decreasing rank).
+    Lexicographic minimum of (depth, rank) per pixel: the fragments at the pixel's new minimum depth
+    keep the lowest rank, and beat the fragment stored before at that depth, of a higher rank. One
+    index per window: XLA:CPU scatters and gathers a row window 2-3 times faster than its pixels one
+    by one."""
     tile = z.shape[1]
     nearer = jax.lax.scatter_min(zbuf, starts, z, _WINDOWS, mode=_DROP)
     ranks = jnp.where(z == _gather_rows(nearer, starts, tile), rank, _NONE)
@@ -286,10 +295,12 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         starts = jnp.where(ok_row, row * w + col[:, :1], h * w + tile_w).reshape(-1, 1)
         rank = _rank(s, num // slots, slots)
         keep = inside & (z < 1)  # strictly nearer than the cleared buffer
+        key = depth_key(z)
         if floor is not None:
-            z_floor, rank_floor = (_gather_rows(a, starts, tile_w).reshape(z.shape) for a in floor)
-            keep &= (z > z_floor) | ((z == z_floor) & (rank[:, None, None] > rank_floor))
-        return jnp.where(keep, z, jnp.inf).reshape(-1, tile_w), starts, jnp.repeat(rank, tile_h)[:, None]
+            key_floor, rank_floor = (_gather_rows(a, starts, tile_w).reshape(z.shape) for a in floor)
+            keep &= (key > key_floor) | ((key == key_floor) & (rank[:, None, None] > rank_floor))
+        none = depth_key(jnp.array(jnp.inf, z.dtype))
+        return jnp.where(keep, key, none).reshape(-1, tile_w), starts, jnp.repeat(rank, tile_h)[:, None]
 
     def body(carry):
         first, zbuf, idbuf = carry
@@ -304,9 +315,10 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
 
 
 def _buffers(pixels: int, dtype, depth=1, rank=_NONE):
-    """Flat depth and rank buffers filled with `depth` and `rank` (default: cleared), with `_JOB[1] - 1`
-    cells of padding at the end for the last row's windows."""
-    return jnp.full(pixels + _JOB[1] - 1, depth, dtype), jnp.full(pixels + _JOB[1] - 1, rank, jnp.int32)
+    """Flat depth-key (`depth_key`) and rank buffers filled with `depth` and `rank` (default: cleared),
+    with `_JOB[1] - 1` cells of padding at the end for the last row's windows."""
+    key = depth_key(jnp.array(depth, dtype))
+    return jnp.full(pixels + _JOB[1] - 1, key), jnp.full(pixels + _JOB[1] - 1, rank, jnp.int32)
 
 
 def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, " S"], resolution, slots: int):

@@ -95,7 +95,9 @@ def test_vmap_equals_loop():
         one = jr.rasterize(pos[i], faces, resolution=(20, 24))
         np.testing.assert_array_equal(batched.triangle_id[i], one.triangle_id)
         np.testing.assert_array_equal(batched.depth[i], one.depth)
-        np.testing.assert_allclose(batched.bary[i], one.bary, atol=1e-7)
+        # To rounding, as jit against eager: under vmap the barycentrics' stages fuse differently (XLA
+        # contracts other products into FMAs), and Cramer's rule magnifies an ulp.
+        np.testing.assert_allclose(batched.bary[i], one.bary, atol=1e-6)
 
 
 def test_jit_equals_eager():

@@ -9,7 +9,7 @@ import trimesh
 import jaxraster as jr
 from jaxraster._clip import clip_polygons, needs_clipping
 from jaxraster._rasterize import rasterize_reference
-from jaxraster._visibility import _BLOCK, _divmod
+from jaxraster._visibility import _BLOCK, _divmod, depth_key
 
 
 def _assert_same(pos, faces, resolution, **kw):
@@ -147,3 +147,17 @@ def test_divmod_matches_integer_division():
     d, r = jax.jit(_divmod)(jnp.asarray(q, jnp.int32), jnp.asarray(n, jnp.int32))
     np.testing.assert_array_equal(np.asarray(d), q // n)
     np.testing.assert_array_equal(np.asarray(r), q % n)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_depth_key_orders_like_depth(dtype, x64):
+    """The stream's integer depth keys order depths as the float comparison does: random depths in
+    [0, 1], denormals, both zeros, the cleared 1 and inf; equal keys exactly for equal depths."""
+    rng = np.random.default_rng(5)
+    tiny = np.finfo(dtype).smallest_subnormal
+    z = np.concatenate([rng.uniform(0, 1, 4000), rng.uniform(0, 1e-30, 100), [0.0, -0.0, tiny, 2 * tiny, 1.0, np.inf],
+                        np.nextafter(np.float32(1), 0) * np.ones(2)]).astype(dtype)
+    key = np.asarray(jax.jit(depth_key)(jnp.asarray(z)))
+    assert key.dtype == (np.int32 if dtype == "float32" else np.int64)
+    np.testing.assert_array_equal(key[:, None] < key[None, :], z[:, None] < z[None, :])
+    np.testing.assert_array_equal(key[:, None] == key[None, :], z[:, None] == z[None, :])
