@@ -5,6 +5,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._coverage import MAX_RESOLUTION
+from ._xla import any_true
 
 
 def check_resolution(resolution) -> tuple[int, int]:
@@ -44,10 +45,10 @@ def check_faces(faces: ArrayLike, name: str = "faces") -> Array:
 
 def finite_or_error(x: Array, name: str) -> Array:
     """`x`, with a runtime error (also under jit) if it holds NaN or inf."""
-    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{name} contains NaN or inf")
+    return eqx.error_if(x, any_true(~jnp.isfinite(x)), f"{name} contains NaN or inf")
 
 
 def indices_or_error(faces: Array, num_vertices: int, name: str = "faces") -> Array:
     """`faces`, with a runtime error (also under jit) if an index lies outside `[0, num_vertices)`."""
-    bad = jnp.any(faces < 0) | jnp.any(faces >= num_vertices)
+    bad = any_true((faces < 0) | (faces >= num_vertices))
     return eqx.error_if(faces, bad, f"{name} has vertex indices outside [0, {num_vertices})")

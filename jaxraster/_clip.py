@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._safe import safe_div, stable_mul
+from ._xla import any_true
 
 GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
 MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
@@ -75,7 +76,7 @@ def needs_clipping(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int])
     gx_w = stable_mul(jnp.broadcast_to(planes[1, 3], w.shape), w)
     gy_w = stable_mul(jnp.broadcast_to(planes[3, 3], w.shape), w)
     outside = (z + w < 0) | (gx_w - x < 0) | (x + gx_w < 0) | (gy_w - y < 0) | (y + gy_w < 0)
-    return jnp.any(outside)
+    return any_true(outside)
 
 
 def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
+from ._xla import any_true
 
 # Endpoints must satisfy -2**28 <= coordinate < 2**28: then every intermediate of the exact
 # int32 arithmetic below stays below 2**31.
@@ -271,7 +272,7 @@ def draw_segments(
         z1 = check_float_array(z1, "z1", (n,))
         _check_dtype("z0", z0.dtype, "depth", depth.dtype)
         _check_dtype("z1", z1.dtype, "depth", depth.dtype)
-    bad = jnp.any((p0 < -_COORD_LIMIT) | (p0 >= _COORD_LIMIT) | (p1 < -_COORD_LIMIT) | (p1 >= _COORD_LIMIT))
+    bad = any_true((p0 < -_COORD_LIMIT) | (p0 >= _COORD_LIMIT) | (p1 < -_COORD_LIMIT) | (p1 >= _COORD_LIMIT))
     p0, p1 = eqx.error_if((p0, p1), bad, "p0 and p1 coordinates must lie in [-2**28, 2**28)")
     return _draw(
         p0.astype(jnp.int32), p1.astype(jnp.int32), c0, c1, mask, image, depth, z0, z1, depth_bias, resolution

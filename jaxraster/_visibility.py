@@ -37,7 +37,7 @@ from ._coverage import (
     row_terms,
     tile_threshold,
 )
-from ._xla import computed_once
+from ._xla import any_true, computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: 2 H W, clipped to this
@@ -195,7 +195,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
 
     # Without clipping, the rows past fan slot 0 are all dead, and only slot 0's rows are enumerated
     # (O(F), not O(S)): `n` slots per triangle.
-    n_slots = jnp.where(jnp.any(members[tris:]), slots, 1) if slots > 1 else 1
+    n_slots = jnp.where(any_true(members[tris:]), slots, 1) if slots > 1 else 1
 
     def enumerate_chunk(c, carry):
         """Append the members among the sub-triangles of rank order `p` in `(n - 1 - c) T ..< (n - c) T`
@@ -354,7 +354,7 @@ def resolve_layers(
             lambda: _merge_tiles(fresh, live, edges, planes, resolution, slots, floor, reach2),
             lambda: fresh,
         )
-        return ((z, ids), jnp.any(ids != _NONE)), ids
+        return ((z, ids), any_true(ids != _NONE)), ids
 
     start = _buffers(h * w, planes.dtype, -jnp.inf, -1)  # below every fragment's key
     _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)

@@ -39,6 +39,13 @@ def computed_once(fn, key: Array, *args) -> PyTree[Array]:
     return jax.lax.cond(b | ~b, once, zeros, *args)
 
 
+def any_true(x: Array) -> Array:
+    """`jnp.any(x)` as a count of the true entries (fewer than 2^31). XLA:CPU compiles a reduction of
+    booleans into a chain of window reductions whose code is many times larger: about 0.15 s of compile
+    time each, against 0.04 s for the count."""
+    return jnp.sum(x, dtype=jnp.int32) > 0
+
+
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
 
 

@@ -1,11 +1,11 @@
-"""computed_once: the same values and derivatives as the function, whatever its key holds."""
+"""computed_once: the same values and derivatives as the function, whatever its key holds; any_true."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxraster._xla import computed_once
+from jaxraster._xla import any_true, computed_once
 
 
 @pytest.mark.parametrize("key", [0.0, -3.0, 2.5, np.nan, np.inf])
@@ -34,3 +34,15 @@ def test_computed_once_traces_the_function_once():
     out = jax.jit(lambda x: computed_once(fn, x, x))(jnp.linspace(-1, 1, 5))
     assert len(calls) == 1
     np.testing.assert_array_equal(out["b"], [0, 0, 0, 1, 1])
+
+
+def test_any_true_is_any():
+    """On empty, all-false, one true at either end, and random masks of odd sizes (1 to 10^5 + 7)."""
+    rng = np.random.default_rng(2)
+    masks = [np.zeros(0, bool), np.zeros(100_007, bool), np.eye(1, 100_007, 0, bool)[0],
+             np.eye(1, 100_007, 100_006, bool)[0], np.ones(3, bool)]
+    masks += [rng.random(n) < p for n in (1, 33, 1025, 100_007) for p in (0, 1e-5, 0.5)]
+    run = jax.jit(any_true)
+    for mask in masks:
+        assert bool(run(jnp.asarray(mask))) == bool(mask.any())
+    assert bool(run(jnp.asarray(masks[3].reshape(-1, 1)))) == bool(jnp.any(masks[3]))  # any shape
