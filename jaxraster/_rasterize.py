@@ -147,6 +147,8 @@ def _fragments(
     tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
     cofactors = computed_once(_cofactors, sub_id, tri)
+    # In (3, H, W) memory: fused into the stacked output, each channel would gather and compute all three
+    # again (for the normalizing sum). Keyed on `tri`, as `area` below.
     lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri)
     total = lam[0] + lam[1] + lam[2]
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)

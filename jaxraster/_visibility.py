@@ -148,8 +148,8 @@ def _gather_rows(buf: Int[Array, " P"], starts: Int[Array, "N 1"], tile: int) ->
 
 def depth_key(z: Float[Array, "*N"]) -> Int[Array, "*N"]:
     """Depths `z >= 0` (or `inf`) as integers of the same order, their bits (int32 for float32, int64
-    for float64): an integer scatter-min is several times faster than a float one on CPU. `-0.0` maps
-    to `+0.0`'s key; a negative key (from `-inf`, say) is below every depth's."""
+    for float64): an integer scatter-min is several times faster than a float one on CPU. Negative
+    depths (`-0.0`, `-inf`) map to `+0.0`'s key."""
     bits = jax.lax.bitcast_convert_type(z, jnp.int32 if z.dtype.itemsize == 4 else jnp.int64)
     return jnp.maximum(bits, 0)
 
@@ -356,7 +356,7 @@ def resolve_layers(
         )
         return ((z, ids), any_true(ids != _NONE)), ids
 
-    start = _buffers(h * w, planes.dtype, -jnp.inf, -1)  # below every fragment's key
+    start = _buffers(h * w, planes.dtype, 0, -1)  # (depth 0, rank -1): below every fragment's key
     _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
     ranks = ranks[:, : h * w]
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)
