@@ -2,7 +2,8 @@
 
 Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half the image under a
 perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 101,120 faces, the
-memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2. Per configuration:
+memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2; a kind ending in
+`floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping. Per configuration:
 compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t. vertex colours and the
 light position), peak resident memory. Each configuration runs twice, each time in a process of its
 own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
@@ -41,6 +42,12 @@ def scene(kind: str):
     """World positions (V, 3) float32, faces (F, 3) int32, colours (V, 3), view-projection (4, 4)."""
     import trimesh
 
+    if kind.endswith("floor"):  # the scene and a floor under it that runs behind the camera: clipping
+        pos, faces, colors, vp = scene(kind[: -len("floor")])
+        floor = np.array([[-20, -1.2, 10], [20, -1.2, 10], [20, -1.2, -20], [-20, -1.2, -20]], np.float32)
+        quads = len(pos) + np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+        colors = np.concatenate([colors, np.full((4, 3), 0.6, np.float32)])
+        return np.concatenate([pos, floor]), np.concatenate([faces, quads]), colors, vp
     if kind == "quad":
         pos = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
         faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)

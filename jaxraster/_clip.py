@@ -10,6 +10,9 @@ The guard band keeps snapped window coordinates within `GUARD_PX` pixels of the 
 the integers of the exact edge functions (see `_coverage.py`).
 """
 
+import functools
+import operator
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
@@ -65,8 +68,9 @@ def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: 
     return out, jnp.sum(n_emit, axis=1, dtype=jnp.int32)
 
 
-def needs_clipping(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> Bool[Array, ""]:
-    """Whether any vertex is outside a clip plane, `_distance(v, plane) < 0`, decided on the same bits.
+def clip_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, " F"]:
+    """Which triangles have a vertex outside a clip plane, `_distance(v, plane) < 0`, decided on the same
+    bits: those that `clip_polygons` changes.
 
     Written out per plane: with coefficients 0 and +-1 every product but `g w` is exact (`stable_mul`),
     and adding the exact zeros changes at most the sign of a zero, which `< 0` does not see.
@@ -76,7 +80,13 @@ def needs_clipping(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int])
     gx_w = stable_mul(jnp.broadcast_to(planes[1, 3], w.shape), w)
     gy_w = stable_mul(jnp.broadcast_to(planes[3, 3], w.shape), w)
     outside = (z + w < 0) | (gx_w - x < 0) | (x + gx_w < 0) | (gy_w - y < 0) | (y + gy_w < 0)
-    return any_true(outside)
+    # Each vertex compared: a reduction over the 3 vertices would be a slow kernel of its own.
+    return functools.reduce(operator.or_, [outside[:, i] for i in range(outside.shape[1])])
+
+
+def needs_clipping(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, ""]:
+    """Whether any triangle needs clipping (`clip_mask`)."""
+    return any_true(clip_mask(tri_clip, resolution))
 
 
 def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:

@@ -19,11 +19,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
-from ._clip import MAX_SUB, clip_polygons, fan_corners, needs_clipping, unclipped_polygons
+from ._clip import MAX_SUB, clip_mask, clip_polygons, fan_corners, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
-from ._xla import computed_once
+from ._xla import any_true, computed_once
+
+_CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -45,8 +47,8 @@ class Fragments(eqx.Module):
 class _SubTriangles(eqx.Module):
     """Clipped fan triangles. Triangle `f` is clipped to a polygon of up to 8 vertices, cut into a fan
     of `MAX_SUB` slots; the `S = MAX_SUB F` sub-triangles are slot-major, `s = k F + f` is slot `k`
-    (corners `0, k + 1, k + 2`) of triangle `f`. Without clipping, rows `F..<S` are dead and the
-    polygons are the triangles; ties between sub-triangles go to the lower `(triangle, slot)`."""
+    (corners `0, k + 1, k + 2`) of triangle `f`. A triangle that needs no clipping is its own polygon
+    and slot 0, its other slots are dead; ties between sub-triangles go to the lower `(triangle, slot)`."""
 
     vertices: Float[Array, "F*8 7"]  # polygon vertices: clip-space position, barycentrics w.r.t. the triangle
     window: Float[Array, "F*8 3"]  # their float window coordinates (x_w, y_w, z_w), unsnapped
@@ -75,7 +77,6 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # Opaque to XLA's constant folding: with the geometry a compile-time constant (a gradient with
     # respect to colours only, say) XLA would evaluate this setup at compile time, very slowly.
     tri_clip = jax.lax.optimization_barrier(tri_clip)
-    clipping = needs_clipping(tri_clip, resolution)
 
     def fan_setup(clip, win, valid):  # (F, 3, 4) clip-space corners, (F, 3, 3) their window: (F, ...) rows
         ndc_x = safe_div(clip[..., 0], clip[..., 3])
@@ -93,26 +94,46 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    def clipped(t):
-        polygons, count = clip_polygons(t, resolution)
-        window = _window(polygons[..., :4], resolution)
-        slot = lambda _, k: (None, fan_setup(fan_corners(polygons[..., :4], k), fan_corners(window, k), k + 2 < count))
-        _, table = jax.lax.scan(slot, None, jnp.arange(MAX_SUB))
-        return polygons, window, jax.tree.map(lambda a: a.reshape(MAX_SUB * num, *a.shape[2:]), table)
+    # Every triangle set up as itself: fan slot 0 is the triangle, slots 1 to 5 are dead. Each stage in
+    # memory: fused, the window would be recomputed per column of the depth plane, and the setup per
+    # column of the padded tables.
+    window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
+    table = computed_once(lambda: fan_setup(tri_clip, window, jnp.ones(num, bool)), tri_clip)
+    dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
+    unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
+    state = (unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1), jax.tree.map(dead, table))
 
-    def unclipped(t):
-        """Fan slot 0 is the triangle (the same bits as `clipped` gives it), slots 1 to 5 are dead: only
-        `F` rows are set up. Each stage in memory: fused, the window would be recomputed per column of
-        the depth plane, and the setup per column of the padded tables."""
-        window = computed_once(lambda: _window(t, resolution), t)
-        table = computed_once(lambda: fan_setup(t, window, jnp.ones(num, bool)), t)
-        dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
-        unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
-        return unclipped_polygons(t)[0], jnp.concatenate([window, unused], axis=1), jax.tree.map(dead, table)
+    def clip_chunks(state):
+        """Clip only the triangles that need it, `_CLIP_CHUNK` at a time: clipping costs microseconds
+        per triangle, and a triangle that needs none would come back unchanged, bit for bit."""
+        chunk = min(num, _CLIP_CHUNK)
+        # A sort, not a running sum: in the clipped branch only, and a few kernels, not a chain of them.
+        order, n_clip = jnp.argsort(~outside, stable=True).astype(jnp.int32), jnp.sum(outside, dtype=jnp.int32)
+        place = jnp.arange(num + -num % chunk, dtype=jnp.int32)
+        order = jnp.where(place < n_clip, jnp.pad(order, (0, -num % chunk)), num + place)  # padding: dropped
+
+        def clip_chunk(f):  # (chunk,) triangles, those `>= F` padding
+            poly, count = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
+            win = _window(poly[..., :4], resolution)
+            slot = lambda _, k: (None, fan_setup(fan_corners(poly[..., :4], k), fan_corners(win, k), k + 2 < count))
+            return poly, win, jax.lax.scan(slot, None, jnp.arange(MAX_SUB))[1]  # table: (MAX_SUB, chunk, ...)
+
+        def clip_into(state, c):
+            f = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk)
+            poly, win, rows = clip_chunk(f)
+            s = jnp.where(f[None, :] < num, jnp.arange(MAX_SUB)[:, None] * num, MAX_SUB * num) + f[None, :]  # distinct
+            put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)
+            polygons, window, table = state
+            table = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r.reshape(-1, *r.shape[2:])), table, rows)
+            return put(polygons, f, poly), put(window, f, win), table
+
+        step = lambda state, c: (jax.lax.cond(c * chunk < n_clip, clip_into, lambda a, _: a, state, c), None)
+        return jax.lax.scan(step, state, jnp.arange(place.shape[0] // chunk))[0]
 
     # The polygons and their window are only read by `bary_screen` and soft coverage: where nobody
-    # reads them, they are not computed.
-    polygons, window, (live, edges, plane) = jax.lax.cond(clipping, clipped, unclipped, tri_clip)
+    # reads them, XLA drops them from both branches.
+    outside = clip_mask(tri_clip, resolution)
+    polygons, window, (live, edges, plane) = jax.lax.cond(any_true(outside), clip_chunks, lambda a: a, state)
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 

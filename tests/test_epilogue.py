@@ -1,4 +1,4 @@
-"""The setup's fast path for frames that need no clipping: the same decision and the same output as
+"""The setup's fast path for triangles that need no clipping: the same decision and the same output as
 the clipping path."""
 
 import jax
@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import jaxraster as jr
-from jaxraster._clip import _clip_planes, _distance, needs_clipping
+from jaxraster import _rasterize
+from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons, needs_clipping
 
 RES = (37, 53)
 
@@ -70,3 +71,40 @@ def test_unclipped_path_equals_clipping_path(seed):
     np.testing.assert_allclose(fast.bary, clip.bary, rtol=0, atol=1e-6)
     np.testing.assert_allclose(fast.bary_screen, clip.bary_screen, rtol=0, atol=1e-6)
     np.testing.assert_allclose(g_fast, g_clip[: len(pos)], rtol=1e-5, atol=1e-5 * np.abs(g_fast).max())
+
+
+def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
+    """Only the triangles that need clipping are clipped, a chunk at a time: with chunks of 4, 13 of 40
+    triangles scattered among them, the polygons are those of `clip_polygons` on every triangle, the
+    live fan triangles are those of the clipped polygons, and the frame and its gradient are those of a
+    single chunk, bit for bit."""
+    pos, faces = _soup(3, n=40)
+    tri = pos[faces]
+    cut = np.random.default_rng(3).permutation(40)[:13]
+    tri[cut[:7], 0, 3] = -0.4  # a vertex behind the camera
+    tri[cut[7:], 1, :] *= np.array([3e5, 1, 1, 1], np.float32)  # far outside the guard band in x
+    pos, faces = tri.reshape(-1, 4), np.arange(120).reshape(40, 3)
+    tri = jnp.asarray(tri)
+    np.testing.assert_array_equal(np.flatnonzero(clip_mask(tri, RES)), np.sort(cut))
+    want_polygons, want_count = clip_polygons(tri, RES)
+    ct = jax.random.normal(jax.random.key(3), RES + (7,))
+
+    def render(p):
+        frags = jr.rasterize(p, faces, resolution=RES)
+        return jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct), frags
+
+    got = {}
+    for chunk in (4, 64):
+        monkeypatch.setattr(_rasterize, "_CLIP_CHUNK", chunk)
+        sub = _rasterize._sub_triangles(tri, RES, False)
+        polygons = sub.vertices.reshape(40, 8, 7)
+        np.testing.assert_array_equal(polygons, want_polygons)
+        fan = np.arange(MAX_SUB)[:, None] + 2 < np.asarray(want_count)[None, :]  # (slot, triangle)
+        live = np.asarray(sub.live).reshape(MAX_SUB, 40)
+        assert not (live & ~fan).any() and live[:, cut].any()
+        got[chunk] = jax.value_and_grad(lambda p: render(p), has_aux=True)(jnp.asarray(pos))  # traced afresh
+    (_, a), ga = got[4]
+    (_, b), gb = got[64]
+    assert (np.asarray(a.triangle_id)[..., None] == cut).any()
+    for x, y in zip(jax.tree.leaves((a, ga)), jax.tree.leaves((b, gb))):
+        np.testing.assert_array_equal(x, y)
