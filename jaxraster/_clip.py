@@ -18,7 +18,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._safe import safe_div, stable_mul
-from ._xla import any_true
 
 GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
 MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
@@ -82,11 +81,6 @@ def clip_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> B
     outside = (z + w < 0) | (gx_w - x < 0) | (x + gx_w < 0) | (gy_w - y < 0) | (y + gy_w < 0)
     # Each vertex compared: a reduction over the 3 vertices would be a slow kernel of its own.
     return functools.reduce(operator.or_, [outside[:, i] for i in range(outside.shape[1])])
-
-
-def needs_clipping(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, ""]:
-    """Whether any triangle needs clipping (`clip_mask`)."""
-    return any_true(clip_mask(tri_clip, resolution))
 
 
 def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:

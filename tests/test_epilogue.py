@@ -8,7 +8,7 @@ import pytest
 
 import jaxraster as jr
 from jaxraster import _rasterize
-from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons, needs_clipping
+from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons
 
 RES = (37, 53)
 
@@ -23,7 +23,7 @@ def _soup(seed, n=60, dtype=np.float32):
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_needs_clipping_is_distance_below_zero(request, dtype):
+def test_clip_mask_is_distance_below_zero(request, dtype):
     """The written-out test agrees with `_distance < 0` on every vertex, including vertices exactly on
     a plane and one ulp to either side of it."""
     if dtype == jnp.float64:
@@ -41,7 +41,7 @@ def test_needs_clipping_is_distance_below_zero(request, dtype):
     verts = jnp.concatenate([jnp.asarray(v, dtype) for v in on_plane])
     verts = jnp.concatenate([verts, jnp.nextafter(verts, jnp.inf), jnp.nextafter(verts, -jnp.inf)])
     verts = jnp.concatenate([verts, jnp.zeros((1, 4), dtype)])  # 0 * w keeps signed zeros in play
-    got = jax.vmap(lambda v: needs_clipping(v[None, None], RES))(verts)
+    got = jax.vmap(lambda v: clip_mask(v[None, None], RES)[0])(verts)
     want = jnp.any(jnp.stack([_distance(verts, p) < 0 for p in _clip_planes(RES)]), axis=0)
     assert 0 < int(want.sum()) < verts.shape[0]
     np.testing.assert_array_equal(got, want)
@@ -52,10 +52,10 @@ def test_unclipped_path_equals_clipping_path(seed):
     """A frame that needs no clipping renders as through the clipping path: adding one triangle behind
     the camera (clipped away entirely) forces that path and changes nothing, gradients included."""
     pos, faces = _soup(seed)
-    assert not needs_clipping(jnp.asarray(pos)[faces], RES)
+    assert not clip_mask(jnp.asarray(pos)[faces], RES).any()
     behind = np.array([[0, 0, 0, -1], [1, 0, 0, -1], [0, 1, 0, -1]], np.float32)
     pos2, faces2 = np.concatenate([pos, behind]), np.concatenate([faces, len(pos) + np.arange(3)[None]])
-    assert needs_clipping(jnp.asarray(pos2)[faces2], RES)
+    assert clip_mask(jnp.asarray(pos2)[faces2], RES).any()
     ct = jax.random.normal(jax.random.key(seed), RES + (7,))
 
     def render(p, f):

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import jaxraster as jr
-from jaxraster._clip import clip_polygons, needs_clipping
+from jaxraster._clip import clip_mask, clip_polygons
 from jaxraster._rasterize import rasterize_reference
 from jaxraster._visibility import _BLOCK, _divmod, depth_key
 
@@ -110,8 +110,8 @@ def test_unclipped_triangles_keep_their_bits_when_another_is_clipped():
     pos[:, 2] = np.clip(pos[:, 2], -0.9 * pos[:, 3], 0.9 * pos[:, 3])  # in front of the near plane
     behind = np.array([[0, 0, -2, 1], [0.3, 0, -2, 1], [0, 0.3, -2, 1]], np.float32)  # clipped away
     more_pos, more_faces = np.concatenate([pos, behind]), np.concatenate([faces, [len(pos) + np.arange(3)]])
-    assert not needs_clipping(jnp.asarray(pos[faces]), (48, 64))
-    assert needs_clipping(jnp.asarray(more_pos[more_faces]), (48, 64))
+    assert not clip_mask(jnp.asarray(pos[faces]), (48, 64)).any()
+    assert clip_mask(jnp.asarray(more_pos[more_faces]), (48, 64)).any()
     plain = _assert_same(pos, faces, (48, 64))
     clipped = _assert_same(more_pos, more_faces, (48, 64))
     assert (np.asarray(plain.triangle_id) >= 0).mean() > 0.3
