@@ -89,8 +89,8 @@ def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
     want_polygons, want_count = clip_polygons(tri, RES)
     ct = jax.random.normal(jax.random.key(3), RES + (7,))
 
-    def render(p):
-        frags = jr.rasterize(p, faces, resolution=RES)
+    def render(p):  # not `jr.rasterize`: its compiled program would be reused across chunk sizes
+        frags = _rasterize._rasterize(p, faces, RES, False, _rasterize.resolve_stream)
         return jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct), frags
 
     got = {}
@@ -102,7 +102,7 @@ def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
         fan = np.arange(MAX_SUB)[:, None] + 2 < np.asarray(want_count)[None, :]  # (slot, triangle)
         live = np.asarray(sub.live).reshape(MAX_SUB, 40)
         assert not (live & ~fan).any() and live[:, cut].any()
-        got[chunk] = jax.value_and_grad(lambda p: render(p), has_aux=True)(jnp.asarray(pos))  # traced afresh
+        got[chunk] = jax.jit(jax.value_and_grad(render, has_aux=True))(jnp.asarray(pos))  # traced afresh
     (_, a), ga = got[4]
     (_, b), gb = got[64]
     assert (np.asarray(a.triangle_id)[..., None] == cut).any()
