@@ -85,19 +85,26 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | 
     resolution = (size, size)
     normals = jr.safe_normalize(jnp.asarray(pos))
 
+    def inverse_length(a, b, c):
+        """`1 / |(a, b, c)|` per pixel, 0 for a (near) zero vector, whose gradient stays finite."""
+        n2 = a * a + b * b + c * c
+        ok = n2 > 1e-12
+        return jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, n2, 1)), 0)
+
     def shade(positions, colors, light):
         pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
         frags = jr.rasterize(pos_clip, faces, resolution=resolution)
         # Three arrays in one pass, not one of 9 channels: the gradient then moves only the colours'
-        # channels. Split, and the dot product written out: XLA on CPU reduces over a size-3 last axis
-        # many times slower than it adds three terms, and in the gradient it pads every slice to the
-        # whole array (the parts of a split are concatenated). The light by components: its gradient is
-        # then three sums over the image, not an (H, W, 3) -> (3,) reduction. README, "Performance notes".
+        # channels. The undifferentiated vectors by `(H, W)` planes, the dot product written out: XLA
+        # on CPU reduces over a size-3 last axis many times slower. The light by components: its
+        # gradient is then three sums over the image. The diffuse factor repeated over the channels:
+        # the gradient of a broadcast would be such a reduction. README, "Performance notes".
         normal, position, color = jr.interpolate((normals, positions, colors), frags, faces)
-        to_light = jnp.concatenate([c - p for c, p in zip(jnp.split(light, 3), jnp.split(position, 3, -1))], -1)
-        n, to_light = jr.safe_normalize(normal), jr.safe_normalize(to_light)
-        (n0, n1, n2), (l0, l1, l2) = jnp.split(n, 3, axis=-1), jnp.split(to_light, 3, axis=-1)
-        diffuse = 0.1 + 0.9 * jnp.clip(n0 * l0 + n1 * l1 + n2 * l2, 0, 1)
+        n = [normal[..., i] for i in range(3)]
+        to_light = [light[i] - position[..., i] for i in range(3)]
+        cosine = n[0] * to_light[0] + n[1] * to_light[1] + n[2] * to_light[2]
+        cosine = cosine * inverse_length(*n) * inverse_length(*to_light)
+        diffuse = (0.1 + 0.9 * jnp.clip(cosine, 0, 1))[..., None]
         return color * jnp.concatenate([diffuse] * 3, axis=-1)
 
     target = jnp.zeros((size, size, 3))

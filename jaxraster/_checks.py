@@ -1,6 +1,7 @@
 """Input validation: shapes and dtypes at trace time, values through `equinox.error_if`."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
@@ -40,7 +41,9 @@ def check_faces(faces: ArrayLike, name: str = "faces") -> Array:
         raise TypeError(f"{name} must be an integer array, got dtype {faces.dtype}")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"{name} must have shape (F, 3), got {faces.shape}")
-    return faces.astype(jnp.int32)
+    # Opaque to XLA's constant folding: faces closed over by a jitted function are a compile-time
+    # constant, and XLA would evaluate their checks and index arithmetic at compile time, slowly.
+    return jax.lax.optimization_barrier(faces.astype(jnp.int32))
 
 
 def finite_or_error(x: Array, name: str) -> Array:

@@ -1,4 +1,5 @@
-"""computed_once: the same values and derivatives as the function, whatever its key holds; any_true."""
+"""computed_once: the same values and derivatives as the function, whatever its key holds; any_true; closed-over
+faces are not folded at compile time."""
 
 import jax
 import jax.numpy as jnp
@@ -46,3 +47,25 @@ def test_any_true_is_any():
     for mask in masks:
         assert bool(run(jnp.asarray(mask))) == bool(mask.any())
     assert bool(run(jnp.asarray(masks[3].reshape(-1, 1)))) == bool(jnp.any(masks[3]))  # any shape
+
+
+def test_closed_over_faces_are_not_folded_at_compile_time():
+    """Faces (and positions) closed over by a jitted function are compile-time constants: XLA would
+    evaluate their checks, columns and gathers while compiling (about 0.5 s at 80k faces). The only
+    constant of `F` or more rows in the forward and gradient programs is the faces array itself."""
+    import re
+
+    import trimesh
+
+    import jaxraster as jr
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)  # 1280 faces, 642 vertices
+    faces = jnp.asarray(mesh.faces, jnp.int32)
+    pos = jnp.asarray(np.c_[0.5 * mesh.vertices, np.ones(len(mesh.vertices))], jnp.float32)
+    colors = jnp.asarray(np.random.default_rng(0).uniform(size=(len(pos), 3)), jnp.float32)
+    image = lambda p, c: jr.interpolate(c, jr.rasterize(p, faces, resolution=(32, 32)), faces)
+    for fn, args in [(image, (pos, colors)), (jax.grad(lambda c: jnp.sum(image(pos, c) ** 2)), (colors,))]:
+        text = jax.jit(fn).lower(*args).compile().as_text()
+        shapes = re.findall(r"= \w+\[([\d,]*)\]\S* constant\(", text)
+        large = [s for s in shapes if s and int(s.split(",")[0]) >= faces.shape[0]]
+        assert large == ["1280,3"], large
