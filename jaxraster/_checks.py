@@ -47,7 +47,9 @@ def check_faces(faces: ArrayLike, name: str = "faces") -> Array:
 
 
 def finite_or_error(x: Array, name: str) -> Array:
-    """`x`, with a runtime error (also under jit) if it holds NaN or inf."""
+    """`x`, with a runtime error (also under jit) if it holds NaN or inf. Opaque to constant folding, as
+    `check_faces`: positions closed over by a gradient with respect to colours, say."""
+    x = jax.lax.optimization_barrier(x)
     return eqx.error_if(x, any_true(~jnp.isfinite(x)), f"{name} contains NaN or inf")
 
 

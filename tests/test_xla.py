@@ -52,7 +52,8 @@ def test_any_true_is_any():
 def test_closed_over_faces_are_not_folded_at_compile_time():
     """Faces (and positions) closed over by a jitted function are compile-time constants: XLA would
     evaluate their checks, columns and gathers while compiling (about 0.5 s at 80k faces). The only
-    constant of `F` or more rows in the forward and gradient programs is the faces array itself."""
+    constant of `F` or more rows in the forward and gradient programs is the faces array itself, and
+    the positions' finite check is left to run time in the gradient, where they are a constant."""
     import re
 
     import trimesh
@@ -69,3 +70,4 @@ def test_closed_over_faces_are_not_folded_at_compile_time():
         shapes = re.findall(r"= \w+\[([\d,]*)\]\S* constant\(", text)
         large = [s for s in shapes if s and int(s.split(",")[0]) >= faces.shape[0]]
         assert large == ["1280,3"], large
+    assert "is-finite(" in text
