@@ -115,8 +115,11 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         def clip_chunk(f):  # (chunk,) triangles, those `>= F` padding
             poly, count = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
             win = _window(poly[..., :4], resolution)
-            slot = lambda _, k: (None, fan_setup(fan_corners(poly[..., :4], k), fan_corners(win, k), k + 2 < count))
-            return poly, win, jax.lax.scan(slot, None, jnp.arange(MAX_SUB))[1]  # table: (MAX_SUB, chunk, ...)
+            # All fan slots in one set-up (rows slot-major, `MAX_SUB chunk`): a loop over them costs
+            # kernels of its own.
+            fans = lambda a: jnp.concatenate([fan_corners(a, jnp.int32(k)) for k in range(MAX_SUB)])
+            exists = (jnp.arange(MAX_SUB)[:, None] + 2 < count[None, :]).reshape(-1)
+            return poly, win, fan_setup(fans(poly[..., :4]), fans(win), exists)
 
         def clip_into(state, c):
             f = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk)
@@ -124,7 +127,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             s = jnp.where(f[None, :] < num, jnp.arange(MAX_SUB)[:, None] * num, MAX_SUB * num) + f[None, :]  # distinct
             put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)
             polygons, window, table = state
-            table = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r.reshape(-1, *r.shape[2:])), table, rows)
+            table = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r), table, rows)
             return put(polygons, f, poly), put(window, f, win), table
 
         step = lambda state, c: (jax.lax.cond(c * chunk < n_clip, clip_into, lambda a, _: a, state, c), None)
