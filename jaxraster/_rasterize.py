@@ -74,9 +74,6 @@ def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Ar
 def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool):
     h, w = resolution
     num = tri_clip.shape[0]
-    # Opaque to XLA's constant folding: with the geometry a compile-time constant (a gradient with
-    # respect to colours only, say) XLA would evaluate this setup at compile time, very slowly.
-    tri_clip = jax.lax.optimization_barrier(tri_clip)
 
     def fan_setup(clip, win, valid):  # (F, 3, 4) clip-space corners, (F, 3, 3) their window: (F, ...) rows
         ndc_x = safe_div(clip[..., 0], clip[..., 3])
@@ -168,12 +165,11 @@ def _fragments(
     xn, yn = (2 * xc - w) / w, (h - 2 * yc) / h  # NDC of pixel centres, correctly rounded
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
     # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
-    tri = jax.lax.optimization_barrier(tri_clip)  # no constant folding, see _sub_triangles
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
-    cofactors = computed_once(_cofactors, sub_id, tri)
+    cofactors = computed_once(_cofactors, sub_id, tri_clip)
     # In (3, H, W) memory: fused into the stacked output, each channel would gather and compute all three
-    # again (for the normalizing sum). Keyed on `tri`, as `area` below.
-    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri)
+    # again (for the normalizing sum). Keyed on `tri_clip`, as `area` below.
+    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri_clip)
     total = lam[0] + lam[1] + lam[2]
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
@@ -182,10 +178,10 @@ def _fragments(
     ex = [sub.window[:, 0][c] - xc for c in corners]
     ey = [sub.window[:, 1][c] - yc for c in corners]
     # In (3, H, W) memory: fused into the (H, W, 3) output, each of its channels would gather and compute
-    # all three again (for the normalizing sum). Keyed on `tri`, not on the ids: under
+    # all three again (for the normalizing sum). Keyed on `tri_clip`, not on the ids: under
     # `rasterize_layers`' vmap over layers it stays a `cond`, compiled as in `rasterize`.
     cross = lambda i, j: ex[i] * ey[j] - ex[j] * ey[i]
-    area = computed_once(lambda: jnp.stack([cross((i + 1) % 3, (i + 2) % 3) for i in range(3)]), tri)
+    area = computed_once(lambda: jnp.stack([cross((i + 1) % 3, (i + 2) % 3) for i in range(3)]), tri_clip)
     total = area[0] + area[1] + area[2]
     screen = [safe_div(area[i], total) for i in range(3)]
     vb = [[sub.vertices[:, 4 + m][c] for m in range(3)] for c in corners]
