@@ -47,10 +47,8 @@ def interpolate(
         raise ValueError(f"attributes must have the same number of vertices V, got {[a.shape for a in parts]}")
     dtype = jnp.result_type(*parts)
     faces = check_faces(faces)
-    tid = fragments.triangle_id
-    hit = tid >= 0
     bary = fragments.bary if perspective else fragments.bary_screen
-    out = _blend(tuple(a.astype(dtype) for a in parts), faces, jnp.where(hit, tid, 0), bary.astype(dtype), hit)
+    out = _blend(tuple(a.astype(dtype) for a in parts), faces, fragments.triangle_id, bary.astype(dtype))
     return out if several else out[0]
 
 
@@ -60,22 +58,26 @@ def _split_points(parts) -> list[int]:
 
 
 @jax.custom_jvp
-def _blend(parts: tuple[Float[Array, "V _"], ...], faces, tid, bary: Float[Array, "H W 3"], hit):
-    """`sum_k bary[..., k] part[faces[tid, k]]` where `hit`, else 0, for each part: `(H, W, C_i)`.
+def _blend(parts: tuple[Float[Array, "V _"], ...], faces, tid: Int[Array, "H W"], bary: Float[Array, "H W 3"]):
+    """`sum_k bary[..., k] part[faces[tid, k]]` where `tid >= 0`, else 0, for each part: `(H, W, C_i)`.
     Computed once into memory (all parts in one pass): fused into each of its consumers (a shader's
     slices, say), it would be recomputed."""
-    values = computed_once(_blend_values, tid, jnp.concatenate(parts, axis=1), faces, tid, bary, hit)
+    values = computed_once(_blend_values, tid, jnp.concatenate(parts, axis=1), faces, tid, bary)
     return tuple(jnp.split(values, _split_points(parts), axis=-1))
 
 
 def _corners(faces, tid):
-    """The three `(H, W)` vertex indices of triangles `tid`, one column at a time: XLA:CPU gathers rows
-    of 3 many times slower than scalars, and these fuse into their consumers."""
-    return [faces[:, k][tid] for k in range(3)]
+    """Whether `tid >= 0`, and the three `(H, W)` vertex indices of triangles `tid` (those of triangle 0
+    where not), one column at a time: XLA:CPU gathers rows of 3 many times slower than scalars, and
+    these fuse into their consumers (computed there, not passed in memory)."""
+    hit = tid >= 0
+    tid = jnp.where(hit, tid, 0)
+    return hit, [faces[:, k][tid] for k in range(3)]
 
 
-def _blend_values(attributes, faces, tid, bary, hit):
-    values = [attributes[c] for c in _corners(faces, tid)]  # (H, W, C) each
+def _blend_values(attributes, faces, tid, bary):
+    hit, corners = _corners(faces, tid)
+    values = [attributes[c] for c in corners]  # (H, W, C) each
     # Written out: XLA on CPU reduces over a size-3 axis far slower than it adds three products.
     out = bary[..., 0:1] * values[0] + bary[..., 1:2] * values[1] + bary[..., 2:3] * values[2]
     return jnp.where(hit[..., None], out, 0)
@@ -86,10 +88,10 @@ def _blend_jvp(primals, tangents):
     transpose (the gradient) is then one scalar scatter-add per channel and corner, many times faster on
     CPU than the scatter of `(H, W, 3, C)` rows that the gather's own transpose is. Parts without a
     tangent cost nothing."""
-    parts, faces, tid, bary, hit = primals
-    d_parts, _, _, d_bary, _ = tangents
-    outs = _blend(parts, faces, tid, bary, hit)
-    corners = _corners(faces, tid)
+    parts, faces, tid, bary = primals
+    d_parts, _, _, d_bary = tangents
+    outs = _blend(parts, faces, tid, bary)
+    hit, corners = _corners(faces, tid)
     d_outs = [jnp.zeros_like(out) for out in outs]
     if not isinstance(d_bary, SymbolicZero):
         attributes = jnp.concatenate(parts, axis=1)

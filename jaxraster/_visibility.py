@@ -211,26 +211,23 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         # One running sum for both the members' places and their jobs' ends (each sum is a chain of
         # kernels), and the members moved to their places in one scatter.
         place, end = jnp.cumsum(jnp.stack([member.astype(jnp.int32), count]), axis=1, dtype=jnp.int32)
-        rows = jnp.zeros((tris, 2), jnp.int32).at[jnp.where(member, place - 1, tris)].set(
-            jnp.stack([s, n_jobs + end], axis=1), mode="drop")
+        rows = jnp.broadcast_to(jnp.array([0, _NONE], jnp.int32), (tris, 2))  # past the last member: no end
+        rows = rows.at[jnp.where(member, place - 1, tris)].set(jnp.stack([s, n_jobs + end], axis=1), mode="drop")
         # In bounds: before chunk c come at most c T members.
         idx = jax.lax.dynamic_update_slice(idx, rows[:, 0], (n_members,))
         ends = jax.lax.dynamic_update_slice(ends, rows[:, 1], (n_members,))
         n_float = jnp.sum(count, dtype=jnp.float32)
         return idx, ends, n_members + place[-1], n_jobs + end[-1], n_jobs_float + n_float
 
-    zeros = jnp.zeros(num, jnp.int32)
-    start = (zeros, zeros, jnp.int32(0), jnp.int32(0), jnp.float32(0))
+    jobs = max(1, block // (tile_h * tile_w))
+    # `ends` past the last member: `_NONE`, `jobs` of them beyond the `S` rows for the block's slice.
+    ends = jnp.full(num + jobs, _NONE, jnp.int32)
+    start = (jnp.zeros(num, jnp.int32), ends, jnp.int32(0), jnp.int32(0), jnp.float32(0))
     idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_chunk, start)
     # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
     too_many = n_jobs_float > 2.0**31 - 4 * block
     total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
-    ends = jnp.where(jnp.arange(num) < n_members, ends, total)
-    starts = jnp.concatenate([jnp.zeros(1, jnp.int32), ends[:-1]])
-    jobs = max(1, block // (tile_h * tile_w))
     assert tile_h <= 4 and tile_h + tile_w <= 12, "tile_threshold holds for i <= 3 rows, i + j <= 10 steps"
-    # A block of `jobs` jobs meets at most `jobs` members, consecutive from the one open at its start.
-    starts = jnp.concatenate([starts, jnp.full(jobs, _NONE, jnp.int32)])
     slot = jnp.arange(jobs, dtype=jnp.int32)
     step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)
 
@@ -238,14 +235,15 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
         their ends, the edges' directions and thresholds at the first centre (`tile_threshold`), and
         the depth plane."""
-        # The member each job belongs to: mark the members that start inside the block, take the
-        # running maximum, offset by the member open at `first`.
+        # The member each job belongs to: mark where the members after the one open at `first` start
+        # (a block of `jobs` jobs meets at most `jobs` of them; the end of one is the start of the
+        # next), take the running maximum, offset by the open one.
         open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
-        opens = jax.lax.dynamic_slice(starts, (open_at_first,), (jobs,)) - first  # > 0 for the next ones
-        mark = jnp.zeros(jobs, jnp.int32).at[jnp.where(opens > 0, opens, jobs)].set(slot, mode="drop")
+        opens = jax.lax.dynamic_slice(ends, (open_at_first,), (jobs,)) - first  # members open + 1 + slot, > 0
+        mark = jnp.zeros(jobs, jnp.int32).at[opens].set(slot + 1, mode="drop")
         t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
         s = idx[t]
-        q = first + slot - starts[t]  # job number within its triangle
+        q = first + slot - jnp.where(t > 0, ends[jnp.maximum(t - 1, 0)], 0)  # job number within its triangle
         # q <= 2^24 on every job in the frame (boxes are clipped to the viewport); padding jobs past
         # the end may exceed it, and are masked by `col_end`.
         e = jax.tree.map(lambda a: a[s], edges)
