@@ -167,12 +167,11 @@ def _fragments(
     # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
     cofactors = computed_once(_cofactors, sub_id, tri_clip)
-    # In memory: fused into the output, each channel would gather and compute all three again (for the
-    # normalizing sum). Already `(H, W, 3)`: from `(3, H, W)` planes, the output's interleaving costs a
-    # pass of its own. Keyed on `tri_clip`, as `area` below.
-    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors], -1), tri_clip)
-    total = lam[..., 0:1] + lam[..., 1:2] + lam[..., 2:3]
-    bary = safe_div(lam, total)
+    # In (3, H, W) memory: fused into the stacked output, each channel would gather and compute all three
+    # again (for the normalizing sum). Keyed on `tri_clip`, as `area` below.
+    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri_clip)
+    total = lam[0] + lam[1] + lam[2]
+    bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
     # cuts it into), mapped back to the original triangle through its vertices' barycentrics vb.
     corners = sub.corner_rows(s)
