@@ -57,6 +57,20 @@ def test_duplicates_and_ties():
     _assert_same(pos, faces, (40, 40))
 
 
+def test_blocks_full_of_one_job_triangles():
+    """More one-job triangles than a block has jobs, then large ones whose jobs run across block ends:
+    the first block's 4096 jobs belong to 4077 triangles (at most one per job)."""
+    resolution = (128, 128)  # a block of 2^17 candidates: 4096 jobs of 4 x 8
+    jobs = _BLOCK[0] // 32
+    pos, faces = _random_soup(11, jobs + 1500, 1.0, 0.015)  # boxes of a few pixels: one job or two
+    big, big_faces = _random_soup(12, 100, 0.6, 0.5)
+    pos = np.concatenate([pos, big])
+    # The big ones first: the stream runs in decreasing id, so it meets them last, across block ends.
+    faces = np.concatenate([big_faces + len(faces) * 3, faces])
+    frags = _assert_same(pos, faces, resolution)
+    assert len(np.unique(np.asarray(frags.triangle_id))) > 500  # hundreds of the small ones are seen
+
+
 def test_clipped_fans_in_rank_order_over_many_blocks():
     """The stream runs in decreasing rank (triangle, then fan slot). A far clipped triangle (id 0) whose
     two fan triangles are both on screen, a nearer screen-filling quad (ids 1, 2) that hides part of
