@@ -200,8 +200,8 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     def enumerate_chunk(c, carry):
         """Append the members among the sub-triangles of rank order `p` in `(n - 1 - c) T ..< (n - c) T`
         (`p = triangle n + slot`), in decreasing `p`, to the members in order, `idx`, with the running
-        count of their jobs, `starts`."""
-        idx, starts, n_members, n_jobs, n_jobs_float = carry
+        count of their jobs, `ends`."""
+        idx, ends, n_members, n_jobs, n_jobs_float = carry
         p = ((n_slots - c) * tris - 1 - jnp.arange(tris)).astype(jnp.int32)
         s = jnp.where(n_slots == 1, p, _unrank(p, tris, slots))  # with all slots, p is the rank
         _, _, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
@@ -215,16 +215,15 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         rows = rows.at[jnp.where(member, place - 1, tris)].set(jnp.stack([s, n_jobs + end], axis=1), mode="drop")
         # In bounds: before chunk c come at most c T members.
         idx = jax.lax.dynamic_update_slice(idx, rows[:, 0], (n_members,))
-        starts = jax.lax.dynamic_update_slice(starts, rows[:, 1], (n_members + 1,))
+        ends = jax.lax.dynamic_update_slice(ends, rows[:, 1], (n_members,))
         n_float = jnp.sum(count, dtype=jnp.float32)
-        return idx, starts, n_members + place[-1], n_jobs + end[-1], n_jobs_float + n_float
+        return idx, ends, n_members + place[-1], n_jobs + end[-1], n_jobs_float + n_float
 
     jobs = max(1, block // (tile_h * tile_w))
-    # Member k's jobs are `starts[k] ..< starts[k + 1]`; past the last member's end: `_NONE`, `jobs` of
-    # them beyond the `S + 1` entries for a block's slice.
-    starts = jnp.full(num + 1 + jobs, _NONE, jnp.int32).at[0].set(0)
-    init = (jnp.zeros(num, jnp.int32), starts, jnp.int32(0), jnp.int32(0), jnp.float32(0))
-    idx, starts, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_chunk, init)
+    # `ends` past the last member: `_NONE`, `jobs` of them beyond the `S` rows for the block's slice.
+    ends = jnp.full(num + jobs, _NONE, jnp.int32)
+    start = (jnp.zeros(num, jnp.int32), ends, jnp.int32(0), jnp.int32(0), jnp.float32(0))
+    idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_chunk, start)
     # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
     too_many = n_jobs_float > 2.0**31 - 4 * block
     total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
@@ -237,14 +236,14 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         their ends, the edges' directions and thresholds at the first centre (`tile_threshold`), and
         the depth plane."""
         # The member each job belongs to: mark where the members after the one open at `first` start
-        # (a block of `jobs` jobs meets at most `jobs` of them), take the running maximum, offset by
-        # the open one.
-        open_at_first = jnp.searchsorted(starts, first, side="right").astype(jnp.int32) - 1
-        opens = jax.lax.dynamic_slice(starts, (open_at_first + 1,), (jobs,)) - first  # > 0
+        # (a block of `jobs` jobs meets at most `jobs` of them; the end of one is the start of the
+        # next), take the running maximum, offset by the open one.
+        open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
+        opens = jax.lax.dynamic_slice(ends, (open_at_first,), (jobs,)) - first  # members open + 1 + slot, > 0
         mark = jnp.zeros(jobs, jnp.int32).at[opens].set(slot + 1, mode="drop")
         t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
         s = idx[t]
-        q = first + slot - starts[t]  # job number within its triangle
+        q = first + slot - jnp.where(t > 0, ends[jnp.maximum(t - 1, 0)], 0)  # job number within its triangle
         # q <= 2^24 on every job in the frame (boxes are clipped to the viewport); padding jobs past
         # the end may exceed it, and are masked by `col_end`.
         e = jax.tree.map(lambda a: a[s], edges)
