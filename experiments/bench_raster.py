@@ -5,7 +5,8 @@ perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 1
 memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2; a kind ending in
 `floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping.
 Per configuration: compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t.
-vertex colours and the light position), peak resident memory. Each configuration runs twice, each time in a process of its
+vertex colours and the light position), peak resident memory; the same with `rasterize(...,
+clip=False)` (no clipping branch), except on scenes that need clipping. Each configuration runs twice, each time in a process of its
 own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
 `malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time. Peers, when
 installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL: the
@@ -69,9 +70,10 @@ def scene(kind: str):
     return pos, faces, colors, vp
 
 
-def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None) -> dict:
+def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None, clip: bool = True) -> dict:
     """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
-    glibc's default `malloc`; save the forward image (H, W, 3) to `image_path` if given."""
+    glibc's default `malloc`, and with `rasterize(..., clip=clip)`; save the forward image (H, W, 3) to
+    `image_path` if given."""
     import jax
     import jax.numpy as jnp
 
@@ -93,7 +95,7 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | 
 
     def shade(positions, colors, light):
         pos_clip = jnp.concatenate([positions, jnp.ones_like(positions[:, :1])], 1) @ jnp.asarray(vp).T
-        frags = jr.rasterize(pos_clip, faces, resolution=resolution)
+        frags = jr.rasterize(pos_clip, faces, resolution=resolution, clip=clip)
         # Three arrays in one pass, not one of 9 channels: the gradient then moves only the colours'
         # channels. The undifferentiated vectors by `(H, W)` planes, the dot product written out: XLA
         # on CPU reduces over a size-3 last axis many times slower. The light by components: its
@@ -251,9 +253,11 @@ def main():
     parser.add_argument("--jaxrenderer-timeout", type=float, default=300.0, help="seconds per config")
     parser.add_argument("--one", nargs=3, metavar=("KIND", "SIZE", "MALLOC"), help=argparse.SUPPRESS)
     parser.add_argument("--image", type=Path, help=argparse.SUPPRESS)  # with --one: save the forward image
+    parser.add_argument("--no-clip", action="store_true", help=argparse.SUPPRESS)  # with --one: clip=False
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats, args.one[2] == "reuse", args.image)))
+        reuse = args.one[2] == "reuse"
+        print(json.dumps(run_one(args.one[0], int(args.one[1]), args.repeats, reuse, args.image, not args.no_clip)))
         return
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -265,6 +269,12 @@ def main():
                 capture_output=True, text=True, check=True).stdout.splitlines()[-1])
             row, default = one("reuse", "--image", str(image)), one("default")
             row["default_malloc"] = {k: default[k] for k in ("forward_ms", "vjp_ms", "peak_rss_mib")}
+            if not kind.endswith("floor"):  # `clip=False`, in a process of its own: its first call compiles afresh
+                unclipped = args.out / f"image_{kind}_{size}_no_clip.npy"
+                no_clip = one("reuse", "--no-clip", "--image", str(unclipped))
+                row["no_clip"] = {k: no_clip[k] for k in ("compile_s", "forward_ms", "vjp_ms")}
+                row["no_clip"]["same_frame"] = bool(np.array_equal(np.load(unclipped), np.load(image)))
+                unclipped.unlink()
             row["llvmpipe"] = run_llvmpipe(kind, size, args.repeats, image)
             row["jaxrenderer"] = run_jaxrenderer(kind, size, args.repeats, args.jaxrenderer_python,
                                                  args.jaxrenderer_max_work, args.jaxrenderer_timeout, image)
@@ -297,21 +307,27 @@ def _ratio(peer, row):
 
 def markdown(rows, machine) -> str:
     head = ("| scene | faces | res | compile s | forward ms | VJP ms | peak MiB | default malloc: forward / VJP ms "
-            "| llvmpipe ms (ratio) | llvmpipe agrees | llvmpipe, colours only | jaxrenderer ms (ratio) "
-            "| jaxrenderer agrees |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "| `clip=False`: compile s / forward / VJP ms, same frame | llvmpipe ms (ratio) | llvmpipe agrees "
+            "| llvmpipe, colours only | jaxrenderer ms (ratio) | jaxrenderer agrees |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in rows:
         d, gl, jr = r["default_malloc"], r["llvmpipe"] or {}, r.get("jaxrenderer") or {}
         share = lambda peer: f"{100 * peer['agree']:.2f}%" if peer.get("agree") is not None else "-"
         colour_only = _ratio({"forward_ms": gl["colour_only_ms"]}, r) if "colour_only_ms" in gl else "-"
+        nc = r.get("no_clip")
+        no_clip = (f"{nc['compile_s']:.2f} / {nc['forward_ms']:.2f} / {nc['vjp_ms']:.2f}, "
+                   f"{'yes' if nc['same_frame'] else 'NO'}" if nc else "-")
         lines.append(f"| {r['kind']} | {r['faces']} | {r['size']}^2 | {r['compile_s']:.2f} | {r['forward_ms']:.2f} "
                      f"| {r['vjp_ms']:.2f} | {r['peak_rss_mib']:.0f} | {d['forward_ms']:.2f} / {d['vjp_ms']:.2f} "
-                     f"| {_ratio(r['llvmpipe'], r)} | {share(gl)} | {colour_only} | {_ratio(r.get('jaxrenderer'), r)} "
+                     f"| {no_clip} | {_ratio(r['llvmpipe'], r)} | {share(gl)} | {colour_only} | {_ratio(r.get('jaxrenderer'), r)} "
                      f"| {share(jr)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
     note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. jaxraster and jaxrenderer with "
-            "`reuse_freed_memory` (its malloc settings), except the default-malloc column. Ratio = peer time / "
+            "`reuse_freed_memory` (its malloc settings), except the default-malloc column. `clip=False`: "
+            "`rasterize` without its clipping branch, in a fresh process (*same frame*: the forward image equals "
+            "the default's, bit for bit). Ratio = peer time / "
             "jaxraster time (above 1: jaxraster is faster). llvmpipe renders jaxraster's frame (diffuse shading "
             "per fragment); *agrees*: the share of pixels whose 8-bit colour is within 1 of jaxraster's in every "
             "channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "

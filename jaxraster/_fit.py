@@ -47,6 +47,7 @@ class Renderer(eqx.Module):
     background: Float[Array, " C"] | None
     perspective: bool
     cull_backfaces: bool
+    clip: bool
     fragments: Fragments | None
     soft: SoftRaster | None
 
@@ -61,7 +62,7 @@ class Renderer(eqx.Module):
             return render(
                 self.vertex_shader, self.fragment_shader, attributes, self.faces, uniforms, resolution=self.resolution,
                 background=self.background, perspective=self.perspective, cull_backfaces=self.cull_backfaces,
-                soft=self.soft,
+                clip=self.clip, soft=self.soft,
             )
         _, varyings = vertex_stage(self.vertex_shader, attributes, uniforms)
         return fragment_stage(
@@ -81,6 +82,7 @@ def renderer(
     background: Float[ArrayLike, " C"] | None = None,
     perspective: bool = True,
     cull_backfaces: bool = False,
+    clip: bool = True,
     fixed_fragments: bool = False,
     soft: SoftRaster | None = None,
 ) -> Renderer:
@@ -110,9 +112,9 @@ def renderer(
         raise ValueError("fixed_fragments and soft exclude each other: soft layers move with the geometry")
     if fixed_fragments:
         pos_clip, _ = _vertex_stage(vertex_shader, attributes, uniforms)
-        fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces)
+        fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces, clip=clip)
     return Renderer(vertex_shader, fragment_shader, attributes, faces, uniforms, where, resolution, background,
-                    perspective, cull_backfaces, fragments, soft)
+                    perspective, cull_backfaces, clip, fragments, soft)
 
 
 class ImageResiduals(eqx.Module):

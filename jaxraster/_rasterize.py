@@ -48,13 +48,19 @@ class _SubTriangles(eqx.Module):
     """Clipped fan triangles. Triangle `f` is clipped to a polygon of up to 8 vertices, cut into a fan
     of `MAX_SUB` slots; the `S = MAX_SUB F` sub-triangles are slot-major, `s = k F + f` is slot `k`
     (corners `0, k + 1, k + 2`) of triangle `f`. A triangle that needs no clipping is its own polygon
-    and slot 0, its other slots are dead; ties between sub-triangles go to the lower `(triangle, slot)`."""
+    and slot 0, its other slots are dead; ties between sub-triangles go to the lower `(triangle, slot)`.
+    Without clipping (`clip=False`) there is one slot, the triangle: `S = F`."""
 
     vertices: Float[Array, "F*8 7"]  # polygon vertices: clip-space position, barycentrics w.r.t. the triangle
     window: Float[Array, "F*8 3"]  # their float window coordinates (x_w, y_w, z_w), unsnapped
     live: Bool[Array, " S"]  # exists, nonzero snapped area, not culled, touches the viewport
     edges: Edges
     plane: Float[Array, "S 5"]  # depth plane (`depth_plane`)
+
+    @property
+    def slots(self) -> int:
+        """Fan slots per triangle: `MAX_SUB`, or 1 without clipping."""
+        return self.live.shape[0] // (self.vertices.shape[0] // 8)
 
     def corner_rows(self, s: Int[Array, "*N"]) -> list[Int[Array, "*N"]]:
         """Rows of `vertices` and `window` holding the three corners of sub-triangles `s >= 0`."""
@@ -71,7 +77,7 @@ def _window(clip: Float[Array, "*S 4"], resolution: tuple[int, int]) -> Float[Ar
     return jnp.stack([stable_mul(x + 1, half_w), stable_mul(1 - y, half_h), z * 0.5 + 0.5], axis=-1)
 
 
-def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool):
+def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int], cull_backfaces: bool, clip: bool):
     h, w = resolution
     num = tri_clip.shape[0]
 
@@ -96,9 +102,15 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # column of the padded tables.
     window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
     table = computed_once(lambda: fan_setup(tri_clip, window, jnp.ones(num, bool)), tri_clip)
-    dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
     unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
-    state = (unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1), jax.tree.map(dead, table))
+    polygons, window = unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1)
+    outside = clip_mask(tri_clip, resolution)
+    if not clip:  # one slot per triangle: no clipping branch, no dead slots, a third fewer kernels
+        message = "a triangle needs clipping (it crosses the near plane or the guard band): use clip=True"
+        live = eqx.error_if(table[0], any_true(outside), message)
+        return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, *table[1:])
+    dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
+    state = (polygons, window, jax.tree.map(dead, table))
 
     def clip_chunks(state):
         """Clip only the triangles that need it, `_CLIP_CHUNK` at a time: clipping costs microseconds
@@ -132,7 +144,6 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
     # The polygons and their window are only read by `bary_screen` and soft coverage: where nobody
     # reads them, XLA drops them from both branches.
-    outside = clip_mask(tri_clip, resolution)
     polygons, window, (live, edges, plane) = jax.lax.cond(any_true(outside), clip_chunks, lambda a: a, state)
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
@@ -202,6 +213,7 @@ def rasterize(
     *,
     resolution: tuple[int, int],
     cull_backfaces: bool = False,
+    clip: bool = True,
 ) -> Fragments:
     """Rasterize triangles with OpenGL's coverage rules and a hard z-buffer.
 
@@ -218,13 +230,18 @@ def rasterize(
     - `resolution`: `(H, W)` static ints. Keyword only.
     - `cull_backfaces`: drop triangles that are clockwise on screen (OpenGL's default culling with
       counter-clockwise front faces). Keyword only.
+    - `clip`: clip to the near plane and the guard band (default). `False` compiles a smaller
+      program without the clipping branch (the first call about a third faster; the same frames, bit
+      for bit) for scenes that need no clipping: every vertex in front of the near plane and within
+      `GUARD_PX = 2^17` pixels of the viewport. A frame with a triangle that needs clipping then raises
+      a runtime error (also under `jit`), never a wrong image. Keyword only.
 
     **Returns:** `Fragments`. `bary` and `depth` are differentiable in `pos_clip` (visibility held
     fixed); `triangle_id` is not.
 
     NaN or inf positions and out-of-range face indices raise a runtime error (also under `jit`).
     """
-    return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_stream)
+    return _rasterize(pos_clip, faces, resolution, cull_backfaces, clip, resolve_stream)
 
 
 @eqx.filter_jit
@@ -234,13 +251,17 @@ def rasterize_reference(
     *,
     resolution: tuple[int, int],
     cull_backfaces: bool = False,
+    clip: bool = True,
 ) -> Fragments:
     """`rasterize` with the O(pixels x triangles) reference resolver: the same output, bit for bit."""
-    return _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve_all_pairs)
+    return _rasterize(pos_clip, faces, resolution, cull_backfaces, clip, resolve_all_pairs)
 
 
-def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F 3 4"], _SubTriangles]:
+def _setup(pos_clip, faces, resolution, cull_backfaces, clip) -> tuple[Float[Array, "F 3 4"], _SubTriangles]:
     """Checked inputs to `(tri_clip, sub-triangles)`, the input of every resolver."""
+    for name, flag in (("cull_backfaces", cull_backfaces), ("clip", clip)):
+        if not isinstance(flag, bool):
+            raise TypeError(f"{name} must be a bool, got {flag!r}")
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
     pos_clip = finite_or_error(pos_clip, "pos_clip")
@@ -248,13 +269,13 @@ def _setup(pos_clip, faces, resolution, cull_backfaces) -> tuple[Float[Array, "F
     tri_clip = pos_clip[faces]
     if faces.shape[0] == 0:
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
-    sub = _sub_triangles(tri_clip, resolution, cull_backfaces)
+    sub = _sub_triangles(tri_clip, resolution, cull_backfaces, clip)
     return tri_clip, sub
 
 
-def _rasterize(pos_clip, faces, resolution, cull_backfaces, resolve) -> Fragments:
+def _rasterize(pos_clip, faces, resolution, cull_backfaces, clip, resolve) -> Fragments:
     resolution = check_resolution(resolution)
-    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces)
+    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces, clip)
     edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
-    sub_id = resolve(edges, frozen, sub.live, resolution, MAX_SUB)
+    sub_id = resolve(edges, frozen, sub.live, resolution, sub.slots)
     return _fragments(sub_id, tri_clip, sub, resolution)

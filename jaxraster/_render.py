@@ -308,6 +308,7 @@ def render(
     background: Float[ArrayLike, " C"] | None = None,
     perspective: bool = True,
     cull_backfaces: bool = False,
+    clip: bool = True,
     soft: SoftRaster | None = None,
 ) -> Float[Array, "H W C"]:
     """Render triangles through a vertex shader and a fragment shader (module docstring).
@@ -325,7 +326,7 @@ def render(
     - `background`: `(C,)` colour of pixels no triangle covers; zeros by default. Keyword only.
     - `perspective`: perspective-correct interpolation of the varyings (default), or affine in screen
       space if False (OpenGL's `noperspective`). Keyword only.
-    - `cull_backfaces`: as in `rasterize`. Keyword only.
+    - `cull_backfaces`, `clip`: as in `rasterize`. Keyword only.
     - `soft`: `SoftRaster(layers, gamma, sigma)` to shade the `layers` nearest fragments of every
       pixel and blend them with the soft z-test (and, with `sigma`, soft coverage): occlusion (and
       silhouette) gradients, at `layers` times the shading cost. `None` (default): the hard z-test.
@@ -339,13 +340,14 @@ def render(
     pos_clip, varyings = vertex_stage(vertex_shader, attributes, uniforms)
     if soft is not None:
         layers = rasterize_layers(
-            pos_clip, faces, resolution=resolution, layers=soft.layers, sigma=soft.sigma, cull_backfaces=cull_backfaces
+            pos_clip, faces, resolution=resolution, layers=soft.layers, sigma=soft.sigma, cull_backfaces=cull_backfaces,
+            clip=clip,
         )
         return soft_fragment_stage(
             fragment_shader, varyings, layers, faces, uniforms, gamma=soft.gamma, background=background,
             perspective=perspective,
         )
-    fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces)
+    fragments = rasterize(pos_clip, faces, resolution=resolution, cull_backfaces=cull_backfaces, clip=clip)
     return fragment_stage(
         fragment_shader, varyings, fragments, faces, uniforms, background=background, perspective=perspective
     )

@@ -24,7 +24,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import check_resolution
-from ._clip import MAX_SUB
 from ._coverage import SUBPIXEL, inside_edge, mul_exact, nearest_edge_point, pixel_centres
 from ._rasterize import Fragments, _fragments, _setup, _SubTriangles
 from ._safe import safe_div
@@ -112,14 +111,14 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
 
 
 @eqx.filter_jit
-def _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces) -> Layers:
-    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces)
+def _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces, clip) -> Layers:
+    tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces, clip)
     edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
     reach2 = None
     if sigma is not None:
         sigma = eqx.error_if(sigma, ~(sigma > 0), "sigma must be positive (squared pixels)")
         reach2 = jax.lax.stop_gradient(SUPPORT * sigma).astype(sub.plane.dtype)
-    sub_ids = resolve_layers(edges, frozen, sub.live, resolution, MAX_SUB, layers, reach2)
+    sub_ids = resolve_layers(edges, frozen, sub.live, resolution, sub.slots, layers, reach2)
     frags = jax.vmap(lambda ids: _fragments(ids, tri_clip, sub, resolution))(sub_ids)
     if sigma is None:
         return Layers(frags, None)
@@ -135,6 +134,7 @@ def rasterize_layers(
     layers: int,
     sigma: Float[ArrayLike, ""] | None = None,
     cull_backfaces: bool = False,
+    clip: bool = True,
 ) -> Layers:
     """The `layers` nearest fragments of every pixel, with hard or soft coverage (module docstring).
 
@@ -155,7 +155,7 @@ def rasterize_layers(
     sigma = None if sigma is None else jnp.asarray(sigma)
     if sigma is not None and sigma.shape != ():
         raise ValueError(f"sigma must be a scalar, got shape {sigma.shape}")
-    return _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces)
+    return _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces, clip)
 
 
 def blend_layers(

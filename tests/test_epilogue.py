@@ -90,13 +90,13 @@ def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
     ct = jax.random.normal(jax.random.key(3), RES + (7,))
 
     def render(p):  # not `jr.rasterize`: its compiled program would be reused across chunk sizes
-        frags = _rasterize._rasterize(p, faces, RES, False, _rasterize.resolve_stream)
+        frags = _rasterize._rasterize(p, faces, RES, False, True, _rasterize.resolve_stream)
         return jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct), frags
 
     got = {}
     for chunk in (4, 64):
         monkeypatch.setattr(_rasterize, "_CLIP_CHUNK", chunk)
-        sub = _rasterize._sub_triangles(tri, RES, False)
+        sub = _rasterize._sub_triangles(tri, RES, False, True)
         polygons = sub.vertices.reshape(40, 8, 7)
         np.testing.assert_array_equal(polygons, want_polygons)
         fan = np.arange(MAX_SUB)[:, None] + 2 < np.asarray(want_count)[None, :]  # (slot, triangle)
@@ -108,3 +108,82 @@ def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
     assert (np.asarray(a.triangle_id)[..., None] == cut).any()
     for x, y in zip(jax.tree.leaves((a, ga)), jax.tree.leaves((b, gb))):
         np.testing.assert_array_equal(x, y)
+
+
+def _needs_clipping(where):
+    """`_soup(5)` with one triangle that needs clipping: a vertex behind the near plane, or one far past
+    the guard band in x."""
+    pos, faces = _soup(5)
+    pos = pos.copy()
+    if where == "near":
+        pos[3 * 7, 2:] = [-1.0, 0.5]  # z + w < 0
+    else:
+        pos[3 * 7 + 1, 0] *= 3e5
+    assert int(clip_mask(jnp.asarray(pos)[faces], RES).sum()) == 1
+    return pos, faces
+
+
+def test_without_clipping_the_frames_and_gradients_are_the_default_ones():
+    """`clip=False` on a scene that needs no clipping: the frame and its gradient, the reference
+    resolver's frame and the soft layers are those of the default, bit for bit."""
+    pos, faces = _soup(4)
+    ct = jax.random.normal(jax.random.key(4), RES + (7,))
+
+    def render(p, clip):
+        frags = jr.rasterize(p, faces, resolution=RES, clip=clip)
+        return jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct), frags
+
+    (_, clipped), g_clipped = jax.value_and_grad(render, has_aux=True)(jnp.asarray(pos), True)
+    (_, unclipped), g_unclipped = jax.value_and_grad(render, has_aux=True)(jnp.asarray(pos), False)
+    assert (np.asarray(clipped.triangle_id) >= 0).mean() > 0.5
+    reference = _rasterize.rasterize_reference(pos, faces, resolution=RES, clip=False)
+    for a, b, c in zip(jax.tree.leaves(clipped), jax.tree.leaves(unclipped), jax.tree.leaves(reference)):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(b, c)
+    np.testing.assert_array_equal(g_clipped, g_unclipped)
+    layers = [jr.rasterize_layers(pos, faces, resolution=RES, layers=2, sigma=0.5, clip=clip) for clip in (True, False)]
+    for a, b in zip(*(jax.tree.leaves(layer) for layer in layers)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_without_clipping_the_clipper_is_not_traced(monkeypatch):
+    """`clip=False` traces no clipping code: with `clip_polygons` broken, it still renders."""
+
+    def broken(*args):
+        raise AssertionError("clip_polygons traced")
+
+    monkeypatch.setattr(_rasterize, "clip_polygons", broken)
+    pos, faces = _soup(6)
+    frags = _rasterize._rasterize(pos, faces, RES, False, False, _rasterize.resolve_stream)  # traced afresh
+    assert (np.asarray(frags.triangle_id) >= 0).any()
+    with pytest.raises(AssertionError, match="clip_polygons traced"):
+        _rasterize._rasterize(pos, faces, RES, False, True, _rasterize.resolve_stream)
+
+
+@pytest.mark.parametrize("where", ["near", "guard"])
+def test_without_clipping_a_triangle_that_needs_it_raises(where):
+    """A frame with a triangle that needs clipping raises under `clip=False`, under `jit` too, never a
+    wrong image; by default it is clipped."""
+    pos, faces = _needs_clipping(where)
+    frame = jax.jit(lambda p, clip: jr.rasterize(p, faces, resolution=RES, clip=clip).depth, static_argnums=1)
+    assert np.isfinite(np.asarray(frame(pos, True))).all()
+    with pytest.raises(Exception, match="a triangle needs clipping"):
+        frame(pos, False).block_until_ready()
+
+
+def test_without_clipping_layers_render_and_renderer_raise_too():
+    """`clip` reaches the rasterizer from `rasterize_layers`, `render` and `renderer`."""
+    pos, faces = _needs_clipping("near")
+    colors = jnp.ones((len(pos), 3))
+    shaders = (lambda a, u: (a["p"], a["c"]), lambda v, u: v)
+    attributes = {"p": jnp.asarray(pos), "c": colors}
+    calls = [
+        lambda: jr.rasterize_layers(pos, faces, resolution=RES, layers=2, clip=False).fragments.depth,
+        lambda: jr.render(*shaders, attributes, faces, None, resolution=RES, clip=False),
+        lambda: jr.renderer(*shaders, attributes, faces, None, where=lambda a, u: a["c"], resolution=RES, clip=False)(colors),
+    ]
+    for call in calls:
+        with pytest.raises(Exception, match="a triangle needs clipping"):
+            call().block_until_ready()
+    with pytest.raises(TypeError, match="clip must be a bool"):
+        jr.rasterize(pos, faces, resolution=RES, clip=None)
