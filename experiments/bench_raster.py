@@ -5,10 +5,11 @@ perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 1
 memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2; a kind ending in
 `floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping.
 Per configuration: compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t.
-vertex colours and the light position), peak resident memory; the same with `rasterize(...,
-clip=False)` (no clipping branch), except on scenes that need clipping. Each configuration runs twice, each time in a process of its
-own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers) and with glibc's default
-`malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time. Peers, when
+vertex colours and the light position), peak resident memory. Each configuration runs in processes of
+its own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers), with glibc's
+default `malloc`, whose per-call page faults cost XLA:CPU a quarter to a third of the time, and, except
+on scenes that need clipping, with `rasterize(..., clip=False)` (no clipping branch; its forward image
+is compared with the default's, bit for bit). Peers, when
 installed, render the same scenes in the same run: Mesa llvmpipe through moderngl (real OpenGL: the
 same frame, diffuse shading per fragment, depth test and readback; and per-vertex colours only, the
 cheaper frame of earlier runs) and jaxrenderer (the same frame, a shader on its API, in the virtual

@@ -106,9 +106,10 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     polygons, window = unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1)
     outside = clip_mask(tri_clip, resolution)
     if not clip:  # one slot per triangle: no clipping branch, no dead slots, a third fewer kernels
-        message = "a triangle needs clipping (it crosses the near plane or the guard band): use clip=True"
-        live = eqx.error_if(table[0], any_true(outside), message)
-        return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, *table[1:])
+        live, edges, plane = table
+        message = "a triangle needs clipping (a vertex behind the near plane or past the guard band): use clip=True"
+        live = eqx.error_if(live, any_true(outside), message)
+        return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
     dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
     state = (polygons, window, jax.tree.map(dead, table))
 
@@ -231,7 +232,7 @@ def rasterize(
     - `cull_backfaces`: drop triangles that are clockwise on screen (OpenGL's default culling with
       counter-clockwise front faces). Keyword only.
     - `clip`: clip to the near plane and the guard band (default). `False` compiles a smaller
-      program without the clipping branch (the first call about a third faster; the same frames, bit
+      program without the clipping branch (a first call about a third shorter; the same frames, bit
       for bit) for scenes that need no clipping: every vertex in front of the near plane and within
       `GUARD_PX = 2^17` pixels of the viewport. A frame with a triangle that needs clipping then raises
       a runtime error (also under `jit`), never a wrong image. Keyword only.
