@@ -26,6 +26,7 @@ from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
 from ._xla import any_true, computed_once
 
 _CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
+_GROUP = 16  # steps per group of the set-up loop: a group with nothing to clip is skipped at once
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -81,9 +82,9 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     h, w = resolution
     num = tri_clip.shape[0]
 
-    def fan_setup(clip, win, valid):  # (F, 3, 4) clip-space corners, (F, 3, 3) their window: (F, ...) rows
-        ndc_x = safe_div(clip[..., 0], clip[..., 3])
-        ndc_y = safe_div(clip[..., 1], clip[..., 3])
+    def fan_setup(corners, win, valid):  # (R, 3, 4) clip-space corners, (R, 3, 3) their window: R rows
+        ndc_x = safe_div(corners[..., 0], corners[..., 3])
+        ndc_y = safe_div(corners[..., 1], corners[..., 3])
         x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
         edges, area_sign = setup_edges(x, y)
         # Each corner compared: a reduction over the 3 corners would be a slow kernel of its own.
@@ -97,55 +98,85 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    # Every triangle set up as itself: fan slot 0 is the triangle, slots 1 to 5 are dead. Each stage in
-    # memory: fused, the window would be recomputed per column of the depth plane, and the setup per
-    # column of the padded tables.
     window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
-    table = computed_once(lambda: fan_setup(tri_clip, window, jnp.ones(num, bool)), tri_clip)
     unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
     polygons, window = unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1)
     outside = clip_mask(tri_clip, resolution)
-    if not clip:  # one slot per triangle: no clipping branch, no dead slots, a third fewer kernels
-        live, edges, plane = table
+    if not clip:  # one slot per triangle: no clipping, no dead slots, a third fewer kernels
+        # Each stage in memory: fused, the window would be recomputed per column of the depth plane.
+        live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window[:, :3], jnp.ones(num, bool)), tri_clip)
         message = "a triangle needs clipping (a vertex behind the near plane or past the guard band): use clip=True"
         live = eqx.error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
-    dead = lambda a: jnp.concatenate([a, jnp.zeros(((MAX_SUB - 1) * num, *a.shape[1:]), a.dtype)])
-    state = (polygons, window, jax.tree.map(dead, table))
 
-    def clip_chunks(state):
-        """Clip only the triangles that need it, `_CLIP_CHUNK` at a time: clipping costs microseconds
-        per triangle, and a triangle that needs none would come back unchanged, bit for bit."""
-        chunk = min(num, _CLIP_CHUNK)
-        # A sort, not a running sum: in the clipped branch only, and a few kernels, not a chain of them.
-        order, n_clip = jnp.argsort(~outside, stable=True).astype(jnp.int32), jnp.sum(outside, dtype=jnp.int32)
-        place = jnp.arange(num + -num % chunk, dtype=jnp.int32)
-        order = jnp.where(place < n_clip, jnp.pad(order, (0, -num % chunk)), num + place)  # padding: dropped
+    # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
+    # as itself (fan slot 0; the other slots stay dead), step i >= 1 clips chunk i - 1 of the triangles
+    # that need it, sorted to the front (clipping costs microseconds per triangle; a triangle that needs
+    # none would come back unchanged, bit for bit), and sets up all their fan slots. The steps past the
+    # clipped triangles do nothing. A set-up of its own for the clipped fans compiled as long again.
+    chunk = min(_CLIP_CHUNK, -(-num // MAX_SUB))  # its fans fit in a step's rows
+    rows = max(num, MAX_SUB * chunk)
+    groups = -(-(1 + -(-num // chunk)) // _GROUP)
+    n_clip = jnp.sum(outside, dtype=jnp.int32)
+    # A sort, not a running sum: a few kernels, not a chain of them; run only where some need clipping.
+    sort = lambda: jnp.argsort(~outside, stable=True).astype(jnp.int32)
+    order = jax.lax.cond(n_clip > 0, sort, lambda: jnp.arange(num, dtype=jnp.int32))
+    place = jnp.arange(groups * _GROUP * chunk, dtype=jnp.int32)
+    order = jnp.where(place < n_clip, jnp.pad(order, (0, place.shape[0] - num)), num)  # `F`: padding, dropped
+    active = lambda i: (i == 0) | ((i - 1) * chunk < n_clip)
+    pad = lambda a: jnp.pad(a, [(0, rows - a.shape[0])] + [(0, 0)] * (a.ndim - 1))
 
-        def clip_chunk(f):  # (chunk,) triangles, those `>= F` padding
+    def step_rows(i):
+        """`rows` fan triangles, their clip-space corners and whether they exist, and the polygons they
+        come from."""
+        f = jax.lax.dynamic_slice_in_dim(order, (i - 1) * chunk, chunk)
+
+        def triangles():
+            return pad(tri_clip), jnp.arange(rows) < num, jnp.zeros((chunk, 8, 7), tri_clip.dtype)
+
+        def clipped():
             poly, count = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
-            win = _window(poly[..., :4], resolution)
-            # All fan slots in one set-up (rows slot-major, `MAX_SUB chunk`): a loop over them costs
-            # kernels of its own.
-            fans = lambda a: jnp.concatenate([fan_corners(a, jnp.int32(k)) for k in range(MAX_SUB)])
+            # All fan slots in the step's rows (slot-major): a loop over them costs kernels of its own.
+            fans = jnp.concatenate([fan_corners(poly[..., :4], jnp.int32(k)) for k in range(MAX_SUB)])
             exists = (jnp.arange(MAX_SUB)[:, None] + 2 < count[None, :]).reshape(-1)
-            return poly, win, fan_setup(fans(poly[..., :4]), fans(win), exists)
+            return pad(fans), pad(exists), poly
 
-        def clip_into(state, c):
-            f = jax.lax.dynamic_slice_in_dim(order, c * chunk, chunk)
-            poly, win, rows = clip_chunk(f)
-            s = jnp.where(f[None, :] < num, jnp.arange(MAX_SUB)[:, None] * num, MAX_SUB * num) + f[None, :]  # distinct
-            put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)
-            polygons, window, table = state
-            table = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r), table, rows)
-            return put(polygons, f, poly), put(window, f, win), table
+        return f, jax.lax.cond(i == 0, triangles, clipped)
 
-        step = lambda state, c: (jax.lax.cond(c * chunk < n_clip, clip_into, lambda a, _: a, state, c), None)
-        return jax.lax.scan(step, state, jnp.arange(place.shape[0] // chunk))[0]
+    def step(state, i):
+        def run(state):
+            f, (corners, exists, poly) = step_rows(i)
+            # In memory: fused, the window would be recomputed per column of the depth plane.
+            win = computed_once(lambda: _window(corners, resolution), corners)
+            table = fan_setup(corners, win, exists)
 
+            def put_slot_0(state):
+                tables, polygons, window = state
+                at_0 = lambda a, r: jax.lax.dynamic_update_slice_in_dim(a, r[: a.shape[0]], 0, 0)
+                return jax.tree.map(at_0, tables, table), polygons, window
+
+            def put_fans(state):
+                tables, polygons, window = state
+                s = jnp.where(f[None, :] < num, jnp.arange(MAX_SUB)[:, None] * num, MAX_SUB * num) + f[None, :]
+                put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)  # distinct rows
+                tables = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r[: MAX_SUB * chunk]), tables, table)
+                return tables, put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution))
+
+            return jax.lax.cond(i == 0, put_slot_0, put_fans, state)
+
+        return jax.lax.cond(active(i), run, lambda a: a, state), None
+
+    def group(state, g):  # `_GROUP` steps, skipped at once where none is active
+        steps = lambda state: jax.lax.scan(step, state, g * _GROUP + jnp.arange(_GROUP))[0]
+        return jax.lax.cond(active(g * _GROUP), steps, lambda a: a, state), None
+
+    step_shape = lambda a: jax.ShapeDtypeStruct((rows, *a.shape[1:]), a.dtype)
+    shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(window[:, :3]), step_shape(outside))
+    dead = jax.tree.map(lambda a: jnp.zeros((MAX_SUB * num, *a.shape[1:]), a.dtype), shapes)
     # The polygons and their window are only read by `bary_screen` and soft coverage: where nobody
-    # reads them, XLA drops them from both branches.
-    polygons, window, (live, edges, plane) = jax.lax.cond(any_true(outside), clip_chunks, lambda a: a, state)
+    # reads them, XLA drops them from the loop.
+    state = jax.lax.scan(group, (dead, polygons, window), jnp.arange(groups))[0]
+    (live, edges, plane), polygons, window = state
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 

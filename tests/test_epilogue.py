@@ -124,8 +124,9 @@ def _needs_clipping(where):
 
 
 def test_without_clipping_the_frames_and_gradients_are_the_default_ones():
-    """`clip=False` on a scene that needs no clipping: the frame and its gradient, the reference
-    resolver's frame and the soft layers are those of the default, bit for bit."""
+    """`clip=False` on a scene that needs no clipping: the frame, the reference resolver's frame and
+    the soft layers are those of the default, bit for bit; the gradient too, to float32 rounding (the
+    default sets the triangles up inside its clipping loop, and sums the gradient in another order)."""
     pos, faces = _soup(4)
     ct = jax.random.normal(jax.random.key(4), RES + (7,))
 
@@ -140,7 +141,7 @@ def test_without_clipping_the_frames_and_gradients_are_the_default_ones():
     for a, b, c in zip(jax.tree.leaves(clipped), jax.tree.leaves(unclipped), jax.tree.leaves(reference)):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(b, c)
-    np.testing.assert_array_equal(g_clipped, g_unclipped)
+    np.testing.assert_allclose(g_clipped, g_unclipped, rtol=1e-5, atol=1e-6 * np.abs(g_unclipped).max())
     layers = [jr.rasterize_layers(pos, faces, resolution=RES, layers=2, sigma=0.5, clip=clip) for clip in (True, False)]
     for a, b in zip(*(jax.tree.leaves(layer) for layer in layers)):
         np.testing.assert_array_equal(a, b)
