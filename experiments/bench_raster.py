@@ -50,6 +50,10 @@ def scene(kind: str):
         quads = len(pos) + np.array([[0, 1, 2], [0, 2, 3]], np.int32)
         colors = np.concatenate([colors, np.full((4, 3), 0.6, np.float32)])
         return np.concatenate([pos, floor]), np.concatenate([faces, quads]), colors, vp
+    if kind.endswith("behind"):  # the scene and a copy of it behind the camera: all of it outside the near plane
+        pos, faces, colors, vp = scene(kind[: -len("behind")])
+        behind = pos + np.array([0, 0, 6.4], np.float32)  # the sphere's centre at camera z = +3.2
+        return np.concatenate([pos, behind]), np.concatenate([faces, faces + len(pos)]), np.concatenate([colors] * 2), vp
     if kind == "quad":
         pos = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
         faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)

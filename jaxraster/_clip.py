@@ -67,9 +67,8 @@ def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: 
     return out, jnp.sum(n_emit, axis=1, dtype=jnp.int32)
 
 
-def clip_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, " F"]:
-    """Which triangles have a vertex outside a clip plane, `_distance(v, plane) < 0`, decided on the same
-    bits: those that `clip_polygons` changes.
+def _outside(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> list[Bool[Array, "F N"]]:
+    """Per clip plane, which vertices are outside it, `_distance(v, plane) < 0`, decided on the same bits.
 
     Written out per plane: with coefficients 0 and +-1 every product but `g w` is exact (`stable_mul`),
     and adding the exact zeros changes at most the sign of a zero, which `< 0` does not see.
@@ -78,9 +77,22 @@ def clip_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> B
     planes = _clip_planes(resolution).astype(tri_clip.dtype)
     gx_w = stable_mul(jnp.broadcast_to(planes[1, 3], w.shape), w)
     gy_w = stable_mul(jnp.broadcast_to(planes[3, 3], w.shape), w)
-    outside = (z + w < 0) | (gx_w - x < 0) | (x + gx_w < 0) | (gy_w - y < 0) | (y + gy_w < 0)
+    return [z + w < 0, gx_w - x < 0, x + gx_w < 0, gy_w - y < 0, y + gy_w < 0]
+
+
+def clip_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, " F"]:
+    """Which triangles have a vertex outside a clip plane: those that `clip_polygons` changes."""
     # Each vertex compared: a reduction over the 3 vertices would be a slow kernel of its own.
+    outside = functools.reduce(operator.or_, _outside(tri_clip, resolution))
     return functools.reduce(operator.or_, [outside[:, i] for i in range(outside.shape[1])])
+
+
+def cull_mask(tri_clip: Float[Array, "F N 4"], resolution: tuple[int, int]) -> Bool[Array, " F"]:
+    """Which triangles have every vertex outside one clip plane: those that `clip_polygons` clips away
+    (to no vertex at all). A triangle wholly behind the camera is one."""
+    planes = _outside(tri_clip, resolution)
+    every = lambda outside: functools.reduce(operator.and_, [outside[:, i] for i in range(outside.shape[1])])
+    return functools.reduce(operator.or_, [every(outside) for outside in planes])
 
 
 def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) -> tuple[Float[Array, "F 8 7"], Int[Array, " F"]]:

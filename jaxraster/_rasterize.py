@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
-from ._clip import MAX_SUB, clip_mask, clip_polygons, fan_corners, unclipped_polygons
+from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
@@ -101,11 +101,13 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
     unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
     polygons, window = unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1)
-    outside = clip_mask(tri_clip, resolution)
+    # Triangles wholly outside one clip plane (behind the camera, say) are dead without clipping.
+    seen = ~cull_mask(tri_clip, resolution)
+    outside = clip_mask(tri_clip, resolution) & seen  # the triangles that clipping cuts
     if not clip:  # one slot per triangle: no clipping, no dead slots, a third fewer kernels
         # Each stage in memory: fused, the window would be recomputed per column of the depth plane.
-        live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window[:, :3], jnp.ones(num, bool)), tri_clip)
-        message = "a triangle needs clipping (a vertex behind the near plane or past the guard band): use clip=True"
+        live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window[:, :3], seen), tri_clip)
+        message = "a triangle needs clipping (it crosses the near plane or the guard band): use clip=True"
         live = eqx.error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
@@ -132,7 +134,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         f = jax.lax.dynamic_slice_in_dim(order, (i - 1) * chunk, chunk)
 
         def triangles():
-            return pad(tri_clip), jnp.arange(rows) < num, jnp.zeros((chunk, 8, 7), tri_clip.dtype)
+            return pad(tri_clip), pad(seen), jnp.zeros((chunk, 8, 7), tri_clip.dtype)
 
         def clipped():
             poly, count = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
@@ -264,9 +266,10 @@ def rasterize(
       counter-clockwise front faces). Keyword only.
     - `clip`: clip to the near plane and the guard band (default). `False` compiles a smaller
       program without the clipping branch (a first call about a third shorter; the same frames, bit
-      for bit) for scenes that need no clipping: every vertex in front of the near plane and within
-      `GUARD_PX = 2^17` pixels of the viewport. A frame with a triangle that needs clipping then raises
-      a runtime error (also under `jit`), never a wrong image. Keyword only.
+      for bit) for scenes that need no clipping: no triangle crosses the near plane or the band
+      `GUARD_PX = 2^17` pixels around the viewport. (A triangle wholly behind the near plane, or
+      wholly past the band, is dropped either way.) A frame with a triangle that needs clipping then
+      raises a runtime error (also under `jit`), never a wrong image. Keyword only.
 
     **Returns:** `Fragments`. `bary` and `depth` are differentiable in `pos_clip` (visibility held
     fixed); `triangle_id` is not.

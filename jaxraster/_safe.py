@@ -75,10 +75,15 @@ def _normalize_jvp(primals, tangents):
 
 
 def _split(x: Float[Array, "*S"]) -> tuple[Float[Array, "*S"], Float[Array, "*S"]]:
-    """`x = hi + lo` exactly, each with at most half the significand bits (12 of 24, or 27/26 of 53)."""
-    int_type, drop = (jnp.int64, 26) if x.dtype == jnp.float64 else (jnp.int32, 12)
-    bits = jax.lax.bitcast_convert_type(x, int_type)
-    hi = jax.lax.bitcast_convert_type(bits & ~((1 << drop) - 1), x.dtype)
+    """`x = hi + lo` exactly, each with at most half the significand bits, so that every product of
+    two parts is exact: 12 and 12 of float32's 24 (`hi` truncated), 26 and 26 of float64's 53 (`hi`
+    rounded to 26 bits, `lo` the signed remainder; truncated, one part would keep 27)."""
+    if x.dtype == jnp.float64:
+        bits = jax.lax.bitcast_convert_type(x, jnp.int64)
+        hi = jax.lax.bitcast_convert_type((bits + (1 << 26)) & ~((1 << 27) - 1), x.dtype)
+    else:
+        bits = jax.lax.bitcast_convert_type(x, jnp.int32)
+        hi = jax.lax.bitcast_convert_type(bits & ~((1 << 12) - 1), x.dtype)
     return hi, x - hi
 
 

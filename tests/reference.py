@@ -11,10 +11,11 @@ SUB = 256
 def stable_mul_np(a, b):
     """numpy twin of `jaxraster._safe.stable_mul`: four exact partial products, summed in order."""
     a, b = np.broadcast_arrays(np.asarray(a), np.asarray(b, dtype=np.asarray(a).dtype))
-    ints, drop = (np.int64, 26) if a.dtype == np.float64 else (np.int32, 12)
+    # float64: the high part rounded to 26 bits (27 dropped), float32: truncated to 12 (12 dropped).
+    ints, drop, half = (np.int64, 27, 1 << 26) if a.dtype == np.float64 else (np.int32, 12, 0)
     mask = ints(~((1 << drop) - 1))
-    ah = (a.view(ints) & mask).view(a.dtype)
-    bh = (np.ascontiguousarray(b).view(ints) & mask).view(a.dtype)
+    high = lambda v: ((np.ascontiguousarray(v).view(ints) + ints(half)) & mask).view(v.dtype)
+    ah, bh = high(a), high(b)
     al, bl = a - ah, b - bh
     return ((ah * bh + ah * bl) + al * bh) + al * bl
 

@@ -8,7 +8,7 @@ import pytest
 
 import jaxraster as jr
 from jaxraster import _rasterize
-from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons
+from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons, cull_mask
 
 RES = (37, 53)
 
@@ -22,13 +22,8 @@ def _soup(seed, n=60, dtype=np.float32):
     return np.concatenate([xy * w, z * w, w], -1).reshape(-1, 4).astype(dtype), np.arange(3 * n).reshape(n, 3)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_clip_mask_is_distance_below_zero(request, dtype):
-    """The written-out test agrees with `_distance < 0` on every vertex, including vertices exactly on
-    a plane and one ulp to either side of it."""
-    if dtype == jnp.float64:
-        request.getfixturevalue("x64")
-    rng = np.random.default_rng(0)
+def _about_the_planes(rng, dtype):
+    """Vertices exactly on each clip plane and one ulp to either side of it, and the origin."""
     w = jnp.asarray(rng.uniform(0.1, 3.0, 400), dtype)
     g = _clip_planes(RES).astype(dtype)[1:, 3]  # gx, gx, gy, gy
     on_plane = [
@@ -40,11 +35,66 @@ def test_clip_mask_is_distance_below_zero(request, dtype):
     ]
     verts = jnp.concatenate([jnp.asarray(v, dtype) for v in on_plane])
     verts = jnp.concatenate([verts, jnp.nextafter(verts, jnp.inf), jnp.nextafter(verts, -jnp.inf)])
-    verts = jnp.concatenate([verts, jnp.zeros((1, 4), dtype)])  # 0 * w keeps signed zeros in play
+    return jnp.concatenate([verts, jnp.zeros((1, 4), dtype)])  # 0 * w keeps signed zeros in play
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_clip_mask_is_distance_below_zero(request, dtype):
+    """The written-out test agrees with `_distance < 0` on every vertex, including vertices exactly on
+    a plane and one ulp to either side of it."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    verts = _about_the_planes(np.random.default_rng(0), dtype)
     got = jax.vmap(lambda v: clip_mask(v[None, None], RES)[0])(verts)
     want = jnp.any(jnp.stack([_distance(verts, p) < 0 for p in _clip_planes(RES)]), axis=0)
     assert 0 < int(want.sum()) < verts.shape[0]
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_culled_triangles_clip_to_nothing(request, dtype):
+    """`cull_mask` (every vertex outside one clip plane) holds only where `clip_polygons` leaves no
+    vertex, on triangles of vertices on the planes and one ulp to either side: dropping them unclipped
+    is clipping them. And it holds on most of those that clip to nothing."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    rng = np.random.default_rng(1)
+    verts = _about_the_planes(rng, dtype)
+    same_plane = rng.integers(0, 400, (4000, 3)) + 400 * rng.integers(0, 5, (4000, 1))  # one plane's vertices
+    same_plane += 2000 * rng.integers(0, 3, (4000, 3))  # each on it, or one ulp to either side
+    tri = verts[np.concatenate([same_plane, rng.integers(0, verts.shape[0], (4000, 3))])]
+    culled = np.asarray(cull_mask(tri, RES))
+    empty = np.asarray(clip_polygons(tri, RES)[1]) == 0
+    assert culled.sum() > 0.9 * empty.sum() > 100
+    assert not (culled & ~empty).any()
+
+
+def test_triangles_wholly_outside_a_plane_change_nothing():
+    """Triangles wholly behind the camera or wholly past the guard band, after a scene's: the frame is
+    the scene's, bit for bit, and its gradient the scene's to float32 rounding, with and without
+    `clip` (they are dropped, not clipped)."""
+    pos, faces = _soup(7)
+    extra = _soup(8, n=30)[0].reshape(30, 3, 4).copy()
+    w = extra[..., 3].copy()
+    extra[:15, :, 2], extra[:15, :, 3] = -0.5 * w[:15], -w[:15]  # behind the camera: z + w < 0
+    extra[15:, :, 0] = 3e5 * w[15:]  # x / w far past the guard band
+    assert np.asarray(cull_mask(jnp.asarray(extra), RES)).all()
+    more_pos = np.concatenate([pos, extra.reshape(-1, 4)])
+    more_faces = np.arange(len(more_pos)).reshape(-1, 3)
+    ct = jax.random.normal(jax.random.key(7), RES + (7,))
+
+    def render(p, f, clip):
+        frags = jr.rasterize(p, f, resolution=RES, clip=clip)
+        return jnp.sum(jnp.concatenate([frags.bary, frags.bary_screen, frags.depth[..., None]], -1) * ct), frags
+
+    (_, want), g_want = jax.value_and_grad(render, has_aux=True)(jnp.asarray(pos), faces, True)
+    assert (np.asarray(want.triangle_id) >= 0).mean() > 0.5
+    for clip in (True, False):
+        (_, got), g_got = jax.value_and_grad(render, has_aux=True)(jnp.asarray(more_pos), more_faces, clip)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(g_got[: len(pos)], g_want, rtol=1e-5, atol=1e-6 * np.abs(g_want).max())
+        assert not np.asarray(g_got[len(pos) :]).any()
 
 
 @pytest.mark.parametrize("seed", [0, 1])
