@@ -8,6 +8,9 @@ test against the cleared buffer instead.
 
 The guard band keeps snapped window coordinates within `GUARD_PX` pixels of the viewport, which bounds
 the integers of the exact edge functions (see `_coverage.py`).
+
+`clip_mask` marks the triangles that clipping changes, `cull_mask` those it clips to nothing (every
+vertex outside one plane): the rasterizer drops these without clipping them.
 """
 
 import functools
