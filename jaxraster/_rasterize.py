@@ -49,7 +49,8 @@ class _SubTriangles(eqx.Module):
     """Clipped fan triangles. Triangle `f` is clipped to a polygon of up to 8 vertices, cut into a fan
     of `MAX_SUB` slots; the `S = MAX_SUB F` sub-triangles are slot-major, `s = k F + f` is slot `k`
     (corners `0, k + 1, k + 2`) of triangle `f`. A triangle that needs no clipping is its own polygon
-    and slot 0, its other slots are dead; ties between sub-triangles go to the lower `(triangle, slot)`.
+    and slot 0, its other slots are dead; one wholly outside a clip plane is its own polygon, dead in
+    every slot. Ties between sub-triangles go to the lower `(triangle, slot)`.
     Without clipping (`clip=False`) there is one slot, the triangle: `S = F`."""
 
     vertices: Float[Array, "F*8 7"]  # polygon vertices: clip-space position, barycentrics w.r.t. the triangle

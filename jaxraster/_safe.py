@@ -81,6 +81,8 @@ def _split(x: Float[Array, "*S"]) -> tuple[Float[Array, "*S"], Float[Array, "*S"
     if x.dtype == jnp.float64:
         bits = jax.lax.bitcast_convert_type(x, jnp.int64)
         hi = jax.lax.bitcast_convert_type((bits + (1 << 26)) & ~((1 << 27) - 1), x.dtype)
+        # Within 2^-27 of the largest float64 rounding overflows: truncate there (its products overflow).
+        hi = jnp.where(jnp.isinf(hi), jax.lax.bitcast_convert_type(bits & ~((1 << 27) - 1), x.dtype), hi)
     else:
         bits = jax.lax.bitcast_convert_type(x, jnp.int32)
         hi = jax.lax.bitcast_convert_type(bits & ~((1 << 12) - 1), x.dtype)

@@ -14,7 +14,12 @@ def stable_mul_np(a, b):
     # float64: the high part rounded to 26 bits (27 dropped), float32: truncated to 12 (12 dropped).
     ints, drop, half = (np.int64, 27, 1 << 26) if a.dtype == np.float64 else (np.int32, 12, 0)
     mask = ints(~((1 << drop) - 1))
-    high = lambda v: ((np.ascontiguousarray(v).view(ints) + ints(half)) & mask).view(v.dtype)
+    def high(v):
+        bits = np.ascontiguousarray(v).view(ints)
+        rounded = ((bits + ints(half)) & mask).view(v.dtype)
+        with np.errstate(invalid="ignore"):
+            return np.where(np.isinf(rounded), (bits & mask).view(v.dtype), rounded)  # overflow: truncated
+
     ah, bh = high(a), high(b)
     al, bl = a - ah, b - bh
     return ((ah * bh + ah * bl) + al * bh) + al * bl
