@@ -3,7 +3,8 @@
 Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half the image under a
 perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 101,120 faces, the
 memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2; a kind ending in
-`floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping.
+`floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping; one
+ending in `behind` (`ico5behind`) adds a copy of the scene behind the camera, dropped unclipped.
 Per configuration: compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t.
 vertex colours and the light position), peak resident memory. Each configuration runs in processes of
 its own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers), with glibc's
