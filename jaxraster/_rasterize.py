@@ -99,15 +99,16 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
-    unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
-    polygons, window = unclipped_polygons(tri_clip)[0], jnp.concatenate([window, unused], axis=1)
+    polygons = unclipped_polygons(tri_clip)[0]
     # Triangles wholly outside one clip plane (behind the camera, say) are dead without clipping.
     seen = ~cull_mask(tri_clip, resolution)
     outside = clip_mask(tri_clip, resolution) & seen  # the triangles that clipping cuts
     if not clip:  # one slot per triangle: no clipping, no dead slots, a third fewer kernels
         # Each stage in memory: fused, the window would be recomputed per column of the depth plane.
-        live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window[:, :3], seen), tri_clip)
+        window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
+        live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window, seen), tri_clip)
+        unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
+        window = jnp.concatenate([window, unused], axis=1)
         message = "a triangle needs clipping (it crosses the near plane or the guard band): use clip=True"
         live = eqx.error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
@@ -156,7 +157,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             def put_slot_0(state):
                 tables, polygons, window = state
                 at_0 = lambda a, r: jax.lax.dynamic_update_slice_in_dim(a, r[: a.shape[0]], 0, 0)
-                return jax.tree.map(at_0, tables, table), polygons, window
+                return jax.tree.map(at_0, tables, table), polygons, at_0(window, win[:num])
 
             def put_fans(state):
                 tables, polygons, window = state
@@ -174,10 +175,11 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         return jax.lax.cond(active(g * _GROUP), steps, lambda a: a, state), None
 
     step_shape = lambda a: jax.ShapeDtypeStruct((rows, *a.shape[1:]), a.dtype)
-    shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(window[:, :3]), step_shape(outside))
+    shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(tri_clip[..., :3]), step_shape(outside))
     dead = jax.tree.map(lambda a: jnp.zeros((MAX_SUB * num, *a.shape[1:]), a.dtype), shapes)
-    # The polygons and their window are only read by `bary_screen` and soft coverage: where nobody
-    # reads them, XLA drops them from the loop.
+    # The polygons and their window (step 0 writes the triangles') are only read by `bary_screen` and
+    # soft coverage: where nobody reads them, XLA drops them from the loop.
+    window = jnp.zeros((num, 8, 3), tri_clip.dtype)
     state = jax.lax.scan(group, (dead, polygons, window), jnp.arange(groups))[0]
     (live, edges, plane), polygons, window = state
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)

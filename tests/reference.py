@@ -17,8 +17,7 @@ def stable_mul_np(a, b):
     def high(v):
         bits = np.ascontiguousarray(v).view(ints)
         rounded = ((bits + ints(half)) & mask).view(v.dtype)
-        with np.errstate(invalid="ignore"):
-            return np.where(np.isinf(rounded), (bits & mask).view(v.dtype), rounded)  # overflow: truncated
+        return np.where(np.isinf(rounded), (bits & mask).view(v.dtype), rounded)  # overflow: truncated
 
     ah, bh = high(a), high(b)
     al, bl = a - ah, b - bh
