@@ -76,17 +76,13 @@ def scene(kind: str):
     return pos, faces, colors, vp
 
 
-def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None, clip: bool = True) -> dict:
-    """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
-    glibc's default `malloc`, and with `rasterize(..., clip=clip)`; save the forward image (H, W, 3) to
-    `image_path` if given."""
+def forward_pass(kind: str, size: int, clip: bool = True):
+    """The benchmark's forward pass on one scene: `shade(positions, colors, light)` -> `(H, W, 3)` (rasterize,
+    interpolate, diffuse shading; not jitted), its arguments, and the faces and view-projection."""
     import jax
     import jax.numpy as jnp
 
     import jaxraster as jr
-
-    if reuse:
-        assert jr.reuse_freed_memory()
 
     pos, faces, colors, vp = scene(kind)
     faces = jnp.asarray(faces)
@@ -115,11 +111,27 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | 
         diffuse = (0.1 + 0.9 * jnp.clip(cosine, 0, 1))[..., None]
         return color * jnp.concatenate([diffuse] * 3, axis=-1)
 
+    return shade, (jnp.asarray(pos), jnp.asarray(colors), jnp.array(LIGHT)), faces, vp
+
+
+def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None, clip: bool = True) -> dict:
+    """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
+    glibc's default `malloc`, and with `rasterize(..., clip=clip)`; save the forward image (H, W, 3) to
+    `image_path` if given."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxraster as jr
+
+    if reuse:
+        assert jr.reuse_freed_memory()
+
+    shade, args, faces, vp = forward_pass(kind, size, clip)
+    resolution = (size, size)
     target = jnp.zeros((size, size, 3))
     forward = jax.jit(shade)
-    loss = lambda c, light: jnp.mean((shade(jnp.asarray(pos), c, light) - target) ** 2)
+    loss = lambda c, light: jnp.mean((shade(args[0], c, light) - target) ** 2)
     vjp = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    args = (jnp.asarray(pos), jnp.asarray(colors), jnp.array(LIGHT))
 
     def median_ms(fn, *a):
         times = []
