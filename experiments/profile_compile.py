@@ -1,7 +1,7 @@
 """Q: where does the first call's time go? Tracing, lowering and XLA's compile, by region of the program.
 
 Compiles `bench_raster.py`'s forward pass (rasterize + interpolate + diffuse shading) for one scene in
-this process, XLA's compile under `jax.profiler`, and prints:
+this process, with XLA's compile under `jax.profiler`, and prints:
 
 - the wall seconds of tracing, lowering, XLA's compile and the first run, and XLA's CPU seconds
   (its compile runs on every core);
@@ -38,6 +38,7 @@ from bench_raster import forward_pass  # noqa: E402
 
 # Ops that run no kernel of their own on XLA:CPU (control flow runs its branches' and bodies' kernels).
 _NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "conditional", "call"}
+_PUBLIC = set(dir(jaxraster))  # jaxraster's own jitted functions, kept in a region's path
 
 
 def kernels(hlo: str) -> list[tuple[str, str, str]]:
@@ -62,11 +63,10 @@ def region(op_name: str, depth: int) -> str:
     (`jit(_where)`, `jit(cumsum)`, ...); a scan's body as `scan`, a loop's as `loop`, branch k of a
     cond as `branchk`."""
     if op_name == "?":
-        return "(no op_name: XLA's copies)"
+        return "(no op_name: XLA's copies and zero fills)"
     parts = op_name.split("/")[1:]
     parts = parts[: max(len(parts) - depth, 1)]
-    public = set(dir(jaxraster))
-    parts = [p for p in parts if not (p.startswith("jit(") and p[4:-1] not in public)]
+    parts = [p for p in parts if not (p.startswith("jit(") and p[4:-1] not in _PUBLIC)]
     path = "/".join(parts).replace("while/body/closed_call", "scan").replace("while/body", "loop")
     path = path.replace("while/cond", "loop-test")
     return re.sub(r"cond/branch_(\d+)_fun", r"branch\1", path) or "(top level)"
