@@ -46,14 +46,14 @@ def check_faces(faces: ArrayLike, name: str = "faces") -> Array:
     return jax.lax.optimization_barrier(faces.astype(jnp.int32))
 
 
-def finite_or_error(x: Array, name: str) -> Array:
-    """`x`, with a runtime error (also under jit) if it holds NaN or inf. Opaque to constant folding, as
-    `check_faces`: positions closed over by a gradient with respect to colours, say."""
-    x = jax.lax.optimization_barrier(x)
-    return eqx.error_if(x, any_true(~jnp.isfinite(x)), f"{name} contains NaN or inf")
-
-
-def indices_or_error(faces: Array, num_vertices: int, name: str = "faces") -> Array:
-    """`faces`, with a runtime error (also under jit) if an index lies outside `[0, num_vertices)`."""
-    bad = any_true((faces < 0) | (faces >= num_vertices))
-    return eqx.error_if(faces, bad, f"{name} has vertex indices outside [0, {num_vertices})")
+def mesh_or_error(positions: Array, faces: Array, name: str = "pos_clip") -> tuple[Array, Array]:
+    """`(positions, faces)`, with a runtime error (also under jit) if `positions` holds NaN or inf or a
+    face index lies outside `[0, len(positions))`: one check, one host callback. The positions are
+    opaque to constant folding, as in `check_faces` (closed over by a gradient with respect to colours,
+    say)."""
+    positions = jax.lax.optimization_barrier(positions)
+    not_finite = any_true(~jnp.isfinite(positions))
+    out_of_range = any_true((faces < 0) | (faces >= positions.shape[0]))
+    messages = [f"{name} contains NaN or inf", f"faces has vertex indices outside [0, {positions.shape[0]})"]
+    index = jnp.where(not_finite, 0, 1)
+    return eqx.branched_error_if((positions, faces), not_finite | out_of_range, index, messages)

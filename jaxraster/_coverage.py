@@ -75,13 +75,22 @@ def equal(a: tuple, b: tuple) -> Bool[Array, "*S"]:
 
 
 class Edges(eqx.Module):
-    """Snapped triangles' vertices `xa`, `ya` `(S, 3)` int32, ordered so the interior is on the
-    positive side of the edges `v0 -> v1`, `v1 -> v2`, `v2 -> v0`. Their directions `dx`, `dy` and
+    """Snapped triangles' vertices `xa = xy[..., 0, :]`, `ya = xy[..., 1, :]` `(S, 3)` int32 (`(*N, 3)`
+    once gathered by ids of shape `N`), ordered so the interior is on the positive side of the edges
+    `v0 -> v1`, `v1 -> v2`, `v2 -> v0`; in one array, so that a table of them is one kernel to write
+    and one gather to read. Their directions `dx`, `dy` and
     `owns` (whether a tie on the edge is covered: a top or left edge) are derived where they are used,
     so that a gather of `Edges` moves only the vertices."""
 
-    xa: Int[Array, "S 3"]
-    ya: Int[Array, "S 3"]
+    xy: Int[Array, "S 2 3"]
+
+    @property
+    def xa(self) -> Int[Array, "S 3"]:
+        return self.xy[..., 0, :]
+
+    @property
+    def ya(self) -> Int[Array, "S 3"]:
+        return self.xy[..., 1, :]
 
     @property
     def dx(self) -> Int[Array, "S 3"]:
@@ -111,7 +120,7 @@ def setup_edges(x: Int[Array, "S 3"], y: Int[Array, "S 3"]) -> tuple[Edges, Int[
     flip = (area_sign < 0)[:, None]
     x = jnp.where(flip, x[:, jnp.array([0, 2, 1])], x)
     y = jnp.where(flip, y[:, jnp.array([0, 2, 1])], y)
-    return Edges(xa=x, ya=y), area_sign
+    return Edges(jnp.stack([x, y], axis=1)), area_sign
 
 
 def row_terms(edges: Edges, rows: Int[Array, " R"]) -> tuple:

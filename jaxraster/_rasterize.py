@@ -18,12 +18,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
+from ._checks import check_faces, check_float_array, check_resolution, mesh_or_error
 from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
-from ._xla import any_true, computed_once
+from ._xla import any_true, computed_once, count_true
 
 _CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
 _GROUP = 16  # steps per group of the set-up loop: a group with nothing to clip is skipped at once
@@ -121,7 +121,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     chunk = min(_CLIP_CHUNK, -(-num // MAX_SUB))  # its fans fit in a step's rows
     rows = max(num, MAX_SUB * chunk)
     groups = -(-(1 + -(-num // chunk)) // _GROUP)
-    n_clip = jnp.sum(outside, dtype=jnp.int32)
+    n_clip = count_true(outside)
     # A sort, not a running sum: a few kernels, not a chain of them; run only where some need clipping.
     sort = lambda: jnp.argsort(~outside, stable=True).astype(jnp.int32)
     order = jax.lax.cond(n_clip > 0, sort, lambda: jnp.arange(num, dtype=jnp.int32))
@@ -147,7 +147,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
         return f, jax.lax.cond(i == 0, triangles, clipped)
 
-    def step(state, i):
+    def step(i, state):
         def run(state):
             f, (corners, exists, poly) = step_rows(i)
             # In memory: fused, the window would be recomputed per column of the depth plane.
@@ -168,11 +168,11 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
             return jax.lax.cond(i == 0, put_slot_0, put_fans, state)
 
-        return jax.lax.cond(active(i), run, lambda a: a, state), None
+        return jax.lax.cond(active(i), run, lambda a: a, state)
 
-    def group(state, g):  # `_GROUP` steps, skipped at once where none is active
-        steps = lambda state: jax.lax.scan(step, state, g * _GROUP + jnp.arange(_GROUP))[0]
-        return jax.lax.cond(active(g * _GROUP), steps, lambda a: a, state), None
+    def group(g, state):  # `_GROUP` steps, skipped at once where none is active
+        steps = lambda state: jax.lax.fori_loop(0, _GROUP, lambda j, state: step(g * _GROUP + j, state), state)
+        return jax.lax.cond(active(g * _GROUP), steps, lambda a: a, state)
 
     step_shape = lambda a: jax.ShapeDtypeStruct((rows, *a.shape[1:]), a.dtype)
     shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(tri_clip[..., :3]), step_shape(outside))
@@ -180,20 +180,22 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # The polygons and their window (step 0 writes the triangles') are only read by `bary_screen` and
     # soft coverage: where nobody reads them, XLA drops them from the loop.
     window = jnp.zeros((num, 8, 3), tri_clip.dtype)
-    state = jax.lax.scan(group, (dead, polygons, window), jnp.arange(groups))[0]
+    # Loops of static length: reverse-mode differentiable (the polygons and window carry gradients).
+    state = jax.lax.fori_loop(0, groups, group, (dead, polygons, window))
     (live, edges, plane), polygons, window = state
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 
-def _cofactors(tri_clip: Float[Array, "F 3 4"]) -> list[tuple[Array, Array, Array]]:
-    """`(a_i, b_i, c_i)`, `(F,)` each, for `i = 0, 1, 2`: the cofactors of `_fragments`."""
+def _cofactors(tri_clip: Float[Array, "F 3 4"]) -> Float[Array, "3 3 F"]:
+    """`[i] = (a_i, b_i, c_i)`, `(F,)` each, for `i = 0, 1, 2`: the cofactors of `_fragments`, in one
+    array (one kernel, not nine)."""
     x, y, ww = tri_clip[:, :, 0], tri_clip[:, :, 1], tri_clip[:, :, 3]
     out = []
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
-        out.append((y[:, j] * ww[:, k] - y[:, k] * ww[:, j], x[:, k] * ww[:, j] - x[:, j] * ww[:, k],
-                    x[:, j] * y[:, k] - x[:, k] * y[:, j]))
-    return out
+        out.append(jnp.stack([y[:, j] * ww[:, k] - y[:, k] * ww[:, j], x[:, k] * ww[:, j] - x[:, j] * ww[:, k],
+                              x[:, j] * y[:, k] - x[:, k] * y[:, j]]))
+    return jnp.stack(out)
 
 
 def _fragments(
@@ -214,7 +216,7 @@ def _fragments(
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
     # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
     # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
-    cofactors = computed_once(_cofactors, sub_id, tri_clip)
+    cofactors = computed_once(_cofactors, tri_clip, tri_clip)
     # In (3, H, W) memory: fused into the stacked output, each channel would gather and compute all three
     # again (for the normalizing sum). Keyed on `tri_clip`, as `area` below.
     lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri_clip)
@@ -302,8 +304,7 @@ def _setup(pos_clip, faces, resolution, cull_backfaces, clip) -> tuple[Float[Arr
             raise TypeError(f"{name} must be a bool, got {flag!r}")
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
-    pos_clip = finite_or_error(pos_clip, "pos_clip")
-    faces = indices_or_error(faces, pos_clip.shape[0])
+    pos_clip, faces = mesh_or_error(pos_clip, faces)
     tri_clip = pos_clip[faces]
     if faces.shape[0] == 0:
         tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing

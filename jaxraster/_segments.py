@@ -15,7 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._checks import check_faces, check_float_array, check_resolution, finite_or_error, indices_or_error
+from ._checks import check_faces, check_float_array, check_resolution, mesh_or_error
 from ._xla import any_true
 
 # Endpoints must satisfy -2**28 <= coordinate < 2**28: then every intermediate of the exact
@@ -364,8 +364,8 @@ def wireframe(
     depth_bias = check_float_array(depth_bias, "depth_bias", ())
     if depth is not None:
         _check_dtype("depth", depth.dtype, "pos_clip", pos_clip.dtype)
-    pos_clip = finite_or_error(pos_clip, "pos_clip")
-    edges, first = _unique_edges(indices_or_error(faces, num_vertices))
+    pos_clip, faces = mesh_or_error(pos_clip, faces)
+    edges, first = _unique_edges(faces)
     p, q = pos_clip[edges[:, 0]], pos_clip[edges[:, 1]]
     cp, cq = colors[edges[:, 0]], colors[edges[:, 1]]
     # Signed distance to the near plane z = -w; clip at the crossing p + t (q - p).

@@ -204,7 +204,8 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         idx, ends, n_members, n_jobs, n_jobs_float = carry
         p = ((n_slots - c) * tris - 1 - jnp.arange(tris)).astype(jnp.int32)
         s = jnp.where(n_slots == 1, p, _unrank(p, tris, slots))  # with all slots, p is the rank
-        _, _, cols, box_rows = _pixel_boxes(edges.xa[s], edges.ya[s], resolution, margin)
+        e = jax.tree.map(lambda a: a[s], edges)
+        _, _, cols, box_rows = _pixel_boxes(e.xa, e.ya, resolution, margin)
         tiles = -(-cols // tile_w) * -(-box_rows // tile_h)
         member = members[s] & (tiles > 0)  # every member has a job
         count = jnp.where(member, tiles, 0)  # jobs per member
@@ -304,7 +305,8 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         first, zbuf, idbuf = carry
         # Two stages computed once into memory: fused into their consumers, the thresholds' exact
         # products would be recomputed per row and column of a job, and the candidates per scatter of
-        # the merge. (The job terms are cheap: recomputed per candidate, they cost no more.)
+        # the merge. The job terms, the operands of the candidates' stage, are in memory too (per job
+        # row and column): the integer ones recomputed per candidate inside it, the frame took 18% longer.
         job = job_terms(computed_once(block_jobs, first, first))
         z, starts, rank = computed_once(block_candidates, first, job)
         return (first + jobs, *_merge(zbuf, idbuf, starts, z, rank))

@@ -40,10 +40,18 @@ def computed_once(fn, key: Array, *args) -> PyTree[Array]:
 
 
 def any_true(x: Array) -> Array:
-    """`jnp.any(x)` as a count of the true entries (fewer than 2^31). XLA:CPU compiles a reduction of
-    booleans into a chain of window reductions whose code is many times larger: about 0.15 s of compile
-    time each, against 0.04 s for the count."""
-    return jnp.sum(x, dtype=jnp.int32) > 0
+    """`jnp.any(x)` as a float32 sum of `x` (a sum of zeros and ones is positive exactly when one is
+    true). XLA:CPU compiles a large reduction of booleans or integers (a mesh's 20,000 faces, say) into a
+    chain of window reductions, 3 to 5 kernels, and a float one into a single XNNPACK kernel."""
+    return jnp.sum(x.astype(jnp.float32)) > 0
+
+
+def count_true(x: Array) -> Array:
+    """`jnp.sum(x)` as int32, summed in float32 (one kernel, as `any_true`): exact while `x` has fewer
+    than 2^24 entries, by integer sums otherwise."""
+    if x.size >= 2**24:
+        return jnp.sum(x, dtype=jnp.int32)
+    return jnp.sum(x.astype(jnp.float32)).astype(jnp.int32)
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters

@@ -51,6 +51,18 @@ def test_nonfinite_positions_raise_under_jit(bad):
         f(pos).block_until_ready()
 
 
+def test_nan_positions_and_bad_faces_together_name_the_positions():
+    """One check for both (one host callback): NaN positions are named first, the faces otherwise."""
+    pos = TRI.copy()
+    pos[0, 1] = np.nan
+    f = jax.jit(lambda p, faces: jr.rasterize(p, faces, resolution=(8, 8)).depth)
+    with pytest.raises(Exception, match="pos_clip contains NaN or inf"):
+        f(pos, np.array([[0, 1, 7]])).block_until_ready()
+    with pytest.raises(Exception, match="faces has vertex indices outside"):
+        f(TRI, np.array([[0, 1, 7]])).block_until_ready()
+    assert np.isfinite(np.asarray(f(TRI, FACES))).all()
+
+
 def test_no_faces_is_background():
     frags = jr.rasterize(TRI, np.zeros((0, 3), np.int32), resolution=(5, 7))
     assert (np.asarray(frags.triangle_id) == -1).all() and (np.asarray(frags.depth) == 1).all()

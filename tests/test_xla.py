@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxraster._xla import any_true, computed_once
+from jaxraster._xla import any_true, computed_once, count_true
 
 
 @pytest.mark.parametrize("key", [0.0, -3.0, 2.5, np.nan, np.inf])
@@ -47,6 +47,16 @@ def test_any_true_is_any():
     for mask in masks:
         assert bool(run(jnp.asarray(mask))) == bool(mask.any())
     assert bool(run(jnp.asarray(masks[3].reshape(-1, 1)))) == bool(jnp.any(masks[3]))  # any shape
+
+
+def test_count_true_is_exact():
+    """The float32 sum counts exactly below 2^24 entries (all true: the largest count), and the integer
+    sum takes over from 2^24 entries."""
+    rng = np.random.default_rng(3)
+    masks = [np.zeros(0, bool), np.ones(2**24 - 1, bool), rng.random(100_007) < 0.3, np.ones(2**24 + 5, bool)]
+    for mask in masks:
+        got = jax.jit(count_true)(jnp.asarray(mask))
+        assert got.dtype == jnp.int32 and int(got) == int(mask.sum())
 
 
 def test_closed_over_faces_are_not_folded_at_compile_time():

@@ -1,0 +1,135 @@
+"""Q: does a change shorten the first call, or slow the frame? Two source trees, compared in one process.
+
+This VM's speed swings by 2x within minutes, more than most changes move a compile time, so fresh
+processes taken in turn need many samples. Here each tree's jaxraster lowers `bench_raster.py`'s
+forward pass in a subprocess of its own, and this process then compiles the lowered programs in turn,
+`--rounds` times, and runs them in turn, 10 frames at a time: both see the same spell of the machine.
+
+- Compile: the program as `rasterize` builds it (with its host-callback checks). XLA's wall and CPU
+  seconds, median and minimum.
+- Frames: the program lowered with `EQX_ON_ERROR=nan` (the same checks without host callbacks, which a
+  program compiled from its text cannot call; no check fires on the benchmark's scene). Median and
+  25th percentile, and whether every tree gives the first tree's frame, bit for bit.
+
+Tracing and lowering are timed once per tree, in its subprocess.
+
+Run: `python experiments/compare_compile.py --trees ../main . --rounds 12` (`--kind`, `--size`,
+`--no-clip` as in `profile_compile.py`). It uses JAX's private compile entry points (`jax._src`).
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def dump(tree: str, out: str, kind: str, size: int, clip: bool) -> None:
+    """In a subprocess: lower the forward pass with the jaxraster of `tree`, write its text to `out`."""
+    sys.path.insert(0, str(Path(tree).resolve()))
+    sys.path.insert(1, str(Path(__file__).parent))
+    import jax
+
+    import jaxraster
+    from bench_raster import forward_pass
+
+    assert Path(jaxraster.__file__).resolve().is_relative_to(Path(tree).resolve()), jaxraster.__file__
+    shade, inputs, _, _ = forward_pass(kind, size, clip)
+    t0 = time.perf_counter()
+    traced = jax.jit(shade).trace(*inputs)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    Path(out).write_text(lowered.as_text())
+    print(json.dumps({"trace_s": t1 - t0, "lower_s": t2 - t1}))
+
+
+def lowered_text(tree: str, out: Path, args, checks: str) -> dict:
+    """Run `dump` for `tree` in a fresh process with `EQX_ON_ERROR=checks`; its trace and lower seconds."""
+    cmd = [sys.executable, __file__, "--dump", tree, str(out), "--kind", args.kind, "--size", str(args.size)]
+    env = dict(os.environ, EQX_ON_ERROR=checks)
+    done = subprocess.run(cmd + (["--no-clip"] if args.no_clip else []), env=env, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"lowering with {tree} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--trees", nargs="+", help="source trees, each holding jaxraster/ (two or more)")
+    parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--kind", default="ico5")
+    parser.add_argument("--size", type=int, default=512)
+    parser.add_argument("--no-clip", action="store_true")
+    parser.add_argument("--dump", nargs=2, metavar=("TREE", "OUT"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.dump:
+        return dump(*args.dump, args.kind, args.size, not args.no_clip)
+    if not args.trees:
+        parser.error("--trees is required")
+
+    import jax
+    from jax._src import compiler, xla_bridge
+    from jax._src.interpreters import mlir
+    from jax._src.lib import xla_client
+    from jax._src.lib.mlir import ir
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import jaxraster
+    from bench_raster import forward_pass
+
+    jaxraster.reuse_freed_memory()
+    backend = xla_bridge.get_backend("cpu")
+    devices = xla_client.DeviceList(tuple(backend.local_devices()[:1]))
+
+    def compile_text(text):
+        with mlir.make_ir_context():
+            return backend.compile_and_load(ir.Module.parse(text), devices, compiler.get_compile_options(1, 1))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        trees, texts = {}, {}
+        for i, tree in enumerate(args.trees):
+            trees[tree] = lowered_text(tree, Path(tmp, f"{i}.mlir"), args, "raise")
+            lowered_text(tree, Path(tmp, f"{i}.nan.mlir"), args, "nan")
+            texts[tree] = Path(tmp, f"{i}.mlir").read_text(), Path(tmp, f"{i}.nan.mlir").read_text()
+
+    _, inputs, _, _ = forward_pass(args.kind, args.size, not args.no_clip)
+    inputs = [jax.device_put(a) for a in inputs]
+    compiles = {tree: [] for tree in trees}
+    for _ in range(args.rounds):
+        for tree in trees:
+            t0, c0 = time.perf_counter(), time.process_time()
+            compile_text(texts[tree][0])
+            compiles[tree].append((time.perf_counter() - t0, time.process_time() - c0))
+    runs = {tree: compile_text(texts[tree][1]) for tree in trees}
+    frames = {tree: np.asarray(exe.execute(inputs)[0]) for tree, exe in runs.items()}
+    times = {tree: [] for tree in trees}
+    for _ in range(args.rounds):
+        for tree, exe in runs.items():
+            for _ in range(10):
+                t0 = time.perf_counter()
+                exe.execute(inputs)[0].block_until_ready()
+                times[tree].append(time.perf_counter() - t0)
+
+    clip = "" if args.no_clip else " clip=True"
+    print(f"{args.kind} {args.size}^2{clip}, {args.rounds} rounds, {len(trees)} trees in turn\n")
+    print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | frame ms (median, p25) | same frame |")
+    print("|---|---|---|---|---|---|---|")
+    first = frames[args.trees[0]]
+    for tree, (t, c) in ((tree, zip(*compiles[tree])) for tree in trees):
+        t, c, ms = list(t), list(c), 1e3 * np.asarray(times[tree])
+        print(
+            f"| {tree} | {trees[tree]['trace_s']:.2f} | {trees[tree]['lower_s']:.2f} | {statistics.median(t):.2f}, "
+            f"{min(t):.2f} | {statistics.median(c):.2f} | {np.median(ms):.2f}, {np.percentile(ms, 25):.2f} | "
+            f"{np.array_equal(frames[tree], first)} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
