@@ -78,9 +78,9 @@ class Edges(eqx.Module):
     """Snapped triangles' vertices `xa = xy[..., 0, :]`, `ya = xy[..., 1, :]` `(S, 3)` int32 (`(*N, 3)`
     once gathered by ids of shape `N`), ordered so the interior is on the positive side of the edges
     `v0 -> v1`, `v1 -> v2`, `v2 -> v0`; in one array, so that a table of them is one kernel to write
-    and one gather to read. Their directions `dx`, `dy` and
-    `owns` (whether a tie on the edge is covered: a top or left edge) are derived where they are used,
-    so that a gather of `Edges` moves only the vertices."""
+    and one gather to read. Their directions `dx`, `dy` and `owns` (whether a tie on the edge is
+    covered: a top or left edge) are derived where they are used, so that a gather of `Edges` moves
+    only the vertices."""
 
     xy: Int[Array, "S 2 3"]
 
