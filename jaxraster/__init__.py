@@ -7,6 +7,7 @@ from ._gradcheck import (
     GradientEntry as GradientEntry,
     check_gradients as check_gradients,
 )
+from ._checks import set_input_checks as set_input_checks
 from ._fit import ImageResiduals as ImageResiduals, Renderer as Renderer, renderer as renderer
 from ._interpolate import interpolate as interpolate
 from ._mesh import Mesh as Mesh, load_mesh as load_mesh, vertex_normals as vertex_normals

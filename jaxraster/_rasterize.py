@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._checks import check_faces, check_float_array, check_resolution, mesh_or_error
+from ._checks import check_faces, check_float_array, check_resolution, checked_jit, error_if, mesh_or_error
 from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
@@ -110,7 +110,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
         window = jnp.concatenate([window, unused], axis=1)
         message = "a triangle needs clipping (it crosses the near plane or the guard band): use clip=True"
-        live = eqx.error_if(live, any_true(outside), message)
+        live = error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
     # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
@@ -245,7 +245,7 @@ def _fragments(
     )
 
 
-@eqx.filter_jit
+@checked_jit
 def rasterize(
     pos_clip: Float[ArrayLike, "V 4"],
     faces: Int[ArrayLike, "F 3"],
@@ -279,12 +279,13 @@ def rasterize(
     **Returns:** `Fragments`. `bary` and `depth` are differentiable in `pos_clip` (visibility held
     fixed); `triangle_id` is not.
 
-    NaN or inf positions and out-of-range face indices raise a runtime error (also under `jit`).
+    NaN or inf positions and out-of-range face indices raise a runtime error (also under `jit`), or
+    mark the outputs (`set_input_checks`).
     """
     return _rasterize(pos_clip, faces, resolution, cull_backfaces, clip, resolve_stream)
 
 
-@eqx.filter_jit
+@checked_jit
 def rasterize_reference(
     pos_clip: Float[ArrayLike, "V 4"],
     faces: Int[ArrayLike, "F 3"],

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int, PyTree
 
-from ._checks import check_faces, check_resolution
+from ._checks import check_faces, check_resolution, checked_jit
 from ._interpolate import interpolate
 from ._rasterize import Fragments, rasterize
 from ._shading import Light, Material, as_lights, phong, phong_terms
@@ -296,7 +296,7 @@ def soft_fragment_stage(
     return blend_layers(colors, layers, gamma=gamma, background=_fill(background, colors))
 
 
-@eqx.filter_jit
+@checked_jit
 def render(
     vertex_shader: Callable[[PyTree, Any], tuple[Float[Array, "4"], PyTree]],
     fragment_shader: Callable[[PyTree, Any], Float[Array, " C"]],

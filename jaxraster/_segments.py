@@ -11,11 +11,10 @@ not stepping, i.e. the ideal line rounded half towards the start. Only the at mo
 `max(H, W)` steps that can be on screen are enumerated, so endpoints may lie far off screen.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._checks import check_faces, check_float_array, check_resolution, mesh_or_error
+from ._checks import check_faces, check_float_array, check_resolution, checked_jit, error_if, mesh_or_error
 from ._xla import any_true
 
 # Endpoints must satisfy -2**28 <= coordinate < 2**28: then every intermediate of the exact
@@ -188,7 +187,7 @@ def _check_targets(image, depth, resolution, num_channels, dtype, dtype_name):
     return image, depth
 
 
-@eqx.filter_jit
+@checked_jit
 def draw_segments(
     p0,
     p1,
@@ -219,7 +218,7 @@ def draw_segments(
     **Arguments:**
 
     - `p0`, `p1`: `(N, 2)` integer pixel coordinates `(column, row)`, row 0 at the top. Each
-        coordinate must lie in `[-2**28, 2**28)` (checked at run time with `eqx.error_if`).
+        coordinate must lie in `[-2**28, 2**28)` (checked at run time: `set_input_checks`).
     - `c0`, `c1`: `(N, C)` float colors at `p0` and `p1`, of one dtype.
     - `resolution`: `(H, W)` Python ints. Keyword only argument.
     - `image`: optional `(H, W, C)` image to draw over, of the colors' dtype; zeros if
@@ -273,7 +272,7 @@ def draw_segments(
         _check_dtype("z0", z0.dtype, "depth", depth.dtype)
         _check_dtype("z1", z1.dtype, "depth", depth.dtype)
     bad = any_true((p0 < -_COORD_LIMIT) | (p0 >= _COORD_LIMIT) | (p1 < -_COORD_LIMIT) | (p1 >= _COORD_LIMIT))
-    p0, p1 = eqx.error_if((p0, p1), bad, "p0 and p1 coordinates must lie in [-2**28, 2**28)")
+    p0, p1 = error_if((p0, p1), bad, "p0 and p1 coordinates must lie in [-2**28, 2**28)")
     return _draw(
         p0.astype(jnp.int32), p1.astype(jnp.int32), c0, c1, mask, image, depth, z0, z1, depth_bias, resolution
     )
@@ -299,7 +298,7 @@ def _unique_edges(faces):
     return jnp.stack([lo, hi], axis=-1), first
 
 
-@eqx.filter_jit
+@checked_jit
 def wireframe(
     pos_clip,
     faces,

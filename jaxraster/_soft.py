@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._checks import check_resolution
+from ._checks import check_resolution, checked_jit, error_if
 from ._coverage import SUBPIXEL, inside_edge, mul_exact, nearest_edge_point, pixel_centres
 from ._rasterize import Fragments, _fragments, _setup, _SubTriangles
 from ._safe import safe_div
@@ -110,13 +110,13 @@ def _soft_fragment(sub_id, frags: Fragments, sub: _SubTriangles, sigma, resoluti
     return logit, clamped
 
 
-@eqx.filter_jit
+@checked_jit
 def _rasterize_layers(pos_clip, faces, resolution, layers, sigma, cull_backfaces, clip) -> Layers:
     tri_clip, sub = _setup(pos_clip, faces, resolution, cull_backfaces, clip)
     edges, frozen = jax.lax.stop_gradient((sub.edges, sub.plane))
     reach2 = None
     if sigma is not None:
-        sigma = eqx.error_if(sigma, ~(sigma > 0), "sigma must be positive (squared pixels)")
+        sigma = error_if(sigma, ~(sigma > 0), "sigma must be positive (squared pixels)")
         reach2 = jax.lax.stop_gradient(SUPPORT * sigma).astype(sub.plane.dtype)
     sub_ids = resolve_layers(edges, frozen, sub.live, resolution, sub.slots, layers, reach2)
     frags = jax.vmap(lambda ids: _fragments(ids, tri_clip, sub, resolution))(sub_ids)

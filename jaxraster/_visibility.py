@@ -19,7 +19,6 @@ of triangle `s % T`, `T = S / slots`), and the rank orders them by triangle, the
 `rank(s) = (s % T) slots + s // T`.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
@@ -37,12 +36,15 @@ from ._coverage import (
     row_terms,
     tile_threshold,
 )
+from ._checks import error_if
 from ._xla import any_true, computed_once
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: 2 H W, clipped to this
 _JOB = (4, 8)  # job of the stream resolver: pixel rows, columns (`tile_threshold`'s bound)
 _NONE = jnp.iinfo(jnp.int32).max
+_MAX_JOBS = 2.0**31  # per frame: job offsets are int32
+_TOO_MANY = "more than 2^31 rasterization jobs in one frame: render in tiles"
 
 
 def compact(mask: Bool[Array, " S"]) -> tuple[Int[Array, " S"], Int[Array, ""]]:
@@ -185,6 +187,9 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     `reach2` (squared pixels), a fragment is also produced at centres outside the triangle within
     `sqrt(reach2)` of one of its edges (soft coverage's support), with the depth of the triangle's
     point nearest to the centre.
+
+    Returns the two buffers and whether the frame has more than `_MAX_JOBS` jobs (then it merges
+    nothing; the caller raises).
     """
     h, w = resolution
     tile_h, tile_w = _JOB
@@ -225,9 +230,10 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     ends = jnp.full(num + jobs, _NONE, jnp.int32)
     start = (jnp.zeros(num, jnp.int32), ends, jnp.int32(0), jnp.int32(0), jnp.float32(0))
     idx, ends, n_members, n_jobs, n_jobs_float = jax.lax.fori_loop(0, n_slots, enumerate_chunk, start)
-    # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame.
-    too_many = n_jobs_float > 2.0**31 - 4 * block
-    total = eqx.error_if(n_jobs, too_many, "more than 2^31 rasterization jobs in one frame: render in tiles")
+    # int32 job offsets: refuse (rather than wrap around) beyond 2^31 jobs per frame. The caller checks
+    # `too_many` outside the loops that this may run in (`resolve_layers`).
+    too_many = n_jobs_float > _MAX_JOBS - 4 * block
+    total = jnp.where(too_many, 0, n_jobs)
     assert tile_h <= 4 and tile_h + tile_w <= 12, "tile_threshold holds for i <= 3 rows, i + j <= 10 steps"
     slot = jnp.arange(jobs, dtype=jnp.int32)
     step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)
@@ -311,7 +317,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         z, starts, rank = computed_once(block_candidates, first, job)
         return (first + jobs, *_merge(zbuf, idbuf, starts, z, rank))
 
-    return jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:]
+    return *jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:], too_many
 
 
 def _buffers(pixels: int, dtype, depth=1, rank=_NONE):
@@ -329,8 +335,9 @@ def resolve_stream(edges: Edges, planes: Float[Array, "S 5"], live: Bool[Array, 
     longer: one loop per size.)
     """
     h, w = resolution
-    _, ranks = _merge_tiles(_buffers(h * w, planes.dtype), live, edges, planes, resolution, slots)
-    ranks = ranks[: h * w]
+    _, ranks, too_many = _merge_tiles(_buffers(h * w, planes.dtype), live, edges, planes, resolution, slots)
+    # Through the check's output, so that the check stays in the program.
+    ranks = jnp.where(error_if(too_many, too_many, _TOO_MANY), _NONE, ranks[: h * w])
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(h, w)
 
 
@@ -349,14 +356,15 @@ def resolve_layers(
 
     def peel(carry, _):
         floor, more = carry
-        z, ids = jax.lax.cond(
+        z, ids, too_many = jax.lax.cond(
             more,
             lambda: _merge_tiles(fresh, live, edges, planes, resolution, slots, floor, reach2),
-            lambda: fresh,
+            lambda: (*fresh, jnp.bool_(False)),
         )
-        return ((z, ids), any_true(ids != _NONE)), ids
+        return ((z, ids), any_true(ids != _NONE)), (ids, too_many)
 
     start = _buffers(h * w, planes.dtype, 0, -1)  # (depth 0, rank -1): below every fragment's key
-    _, ranks = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
-    ranks = ranks[:, : h * w]
+    _, (ranks, too_many) = jax.lax.scan(peel, (start, jnp.bool_(True)), length=layers)
+    too_many = any_true(too_many)
+    ranks = jnp.where(error_if(too_many, too_many, _TOO_MANY), _NONE, ranks[:, : h * w])
     return jnp.where(ranks == _NONE, -1, _unrank(ranks, live.shape[0] // slots, slots)).reshape(layers, h, w)

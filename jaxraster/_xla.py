@@ -66,6 +66,9 @@ def reuse_freed_memory(limit: int = 2**30) -> bool:
 
     Process-wide, for the blocks of the main heap (a thread's own heap still returns a block to the OS
     once it is free; a single heap for all threads would avoid that, but doubled compile times here).
+    JAX runs a CPU program with host callbacks (jaxraster's by default) on the calling thread; one
+    without (`set_input_checks("nan")`) on a worker thread, unless `jax_cpu_enable_async_dispatch` is
+    off.
     Freed memory then stays with the process, up to `limit` bytes at the top of the heap. Returns
     False, changing nothing, where the C library is not glibc. `limit` at most `2^31 - 1`.
     """
