@@ -158,7 +158,8 @@ def test_more_jobs_than_the_limit_raise_or_mark(monkeypatch, layers):
         layered = _checks.checked_jit(_soft._rasterize_layers.__wrapped__)  # traced afresh: reads the limit
         fn = lambda p: layered(p, FACES, RES, 2, None, False, True).fragments
     else:
-        fn = lambda p: _checks.checked_jit(jr.rasterize.__wrapped__)(p, FACES, resolution=RES)  # traced afresh
+        flat = _checks.checked_jit(jr.rasterize.__wrapped__)  # traced afresh: reads the limit
+        fn = lambda p: flat(p, FACES, resolution=RES)
     want = jr.rasterize(small, FACES, resolution=RES).triangle_id
     assert (np.asarray(want) == 0).any()
     np.testing.assert_array_equal(fn(small).triangle_id[0] if layers else fn(small).triangle_id, want)
