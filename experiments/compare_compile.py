@@ -7,14 +7,19 @@ forward pass in a subprocess of its own, and this process then compiles the lowe
 
 - Compile: the program as `rasterize` builds it (with its host-callback checks). XLA's wall and CPU
   seconds, median and minimum.
-- Frames: the program lowered with `EQX_ON_ERROR=nan` (the same checks without host callbacks, which a
-  program compiled from its text cannot call; no check fires on the benchmark's scene). Median and
-  25th percentile, and whether every tree gives the first tree's frame, bit for bit.
+- Frames: the program lowered with `set_input_checks("nan")` (the same checks without host callbacks,
+  which a program compiled from its text cannot call; no check fires on the benchmark's scene). Median
+  and 25th percentile, and whether every tree gives the first tree's output, bit for bit.
+- `--vjp`: the benchmark's VJP program (the gradient of an L2 image loss with respect to the vertex
+  colours and the light) instead of the forward pass; "same frame" compares the colours' gradient.
+- `--options KEY=VALUE ...` (repeatable): a set of XLA compile options (as `jax.jit(...,
+  compiler_options=...)`); each tree is then compiled and run without options and with each set, a row
+  each.
 
 Tracing and lowering are timed once per tree, in its subprocess.
 
 Run: `python experiments/compare_compile.py --trees ../main . --rounds 12` (`--kind`, `--size`,
-`--no-clip` as in `profile_compile.py`). It uses JAX's private compile entry points (`jax._src`).
+`--no-clip` as in `profile_compile.py`; `--vjp`; `--options`). It uses JAX's private compile entry points (`jax._src`).
 """
 
 import argparse
@@ -30,8 +35,9 @@ from pathlib import Path
 import numpy as np
 
 
-def dump(tree: str, out: str, kind: str, size: int, clip: bool) -> None:
-    """In a subprocess: lower the forward pass with the jaxraster of `tree`, write its text to `out`."""
+def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> None:
+    """In a subprocess: lower the forward pass (or its VJP) with the jaxraster of `tree`, with the input
+    checks of `$CHECKS`, and write its text to `out`."""
     sys.path.insert(0, str(Path(tree).resolve()))
     sys.path.insert(1, str(Path(__file__).parent))
     import jax
@@ -40,9 +46,12 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool) -> None:
     from bench_raster import forward_pass
 
     assert Path(jaxraster.__file__).resolve().is_relative_to(Path(tree).resolve()), jaxraster.__file__
+    jaxraster.set_input_checks(os.environ["CHECKS"])
     shade, inputs, _, _ = forward_pass(kind, size, clip)
+    fn = vjp_of(shade, inputs, size) if vjp else shade
+    inputs = inputs[1:] if vjp else inputs
     t0 = time.perf_counter()
-    traced = jax.jit(shade).trace(*inputs)
+    traced = jax.jit(fn).trace(*inputs)
     t1 = time.perf_counter()
     lowered = traced.lower()
     t2 = time.perf_counter()
@@ -50,14 +59,35 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool) -> None:
     print(json.dumps({"trace_s": t1 - t0, "lower_s": t2 - t1}))
 
 
+def vjp_of(shade, inputs, size: int):
+    """`bench_raster.py`'s VJP program: the gradient of an L2 image loss w.r.t. colours and light."""
+    import jax
+    import jax.numpy as jnp
+
+    loss = lambda colors, light: jnp.mean((shade(inputs[0], colors, light) - jnp.zeros((size, size, 3))) ** 2)
+    return jax.grad(loss, argnums=(0, 1))
+
+
 def lowered_text(tree: str, out: Path, args, checks: str) -> dict:
-    """Run `dump` for `tree` in a fresh process with `EQX_ON_ERROR=checks`; its trace and lower seconds."""
+    """Run `dump` for `tree` in a fresh process with `set_input_checks(checks)`; its trace and lower seconds."""
     cmd = [sys.executable, __file__, "--dump", tree, str(out), "--kind", args.kind, "--size", str(args.size)]
-    env = dict(os.environ, EQX_ON_ERROR=checks)
-    done = subprocess.run(cmd + (["--no-clip"] if args.no_clip else []), env=env, capture_output=True, text=True)
+    cmd += (["--no-clip"] if args.no_clip else []) + (["--vjp"] if args.vjp else [])
+    done = subprocess.run(cmd, env=dict(os.environ, CHECKS=checks), capture_output=True, text=True)
     if done.returncode:
         raise RuntimeError(f"lowering with {tree} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def option_value(text: str):
+    """A compile option's value from the command line: bool, int, float or str, as `jax.jit` takes them."""
+    if text in ("true", "false"):
+        return text == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def main():
@@ -67,10 +97,13 @@ def main():
     parser.add_argument("--kind", default="ico5")
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--no-clip", action="store_true")
+    parser.add_argument("--vjp", action="store_true", help="the VJP program instead of the forward pass")
+    parser.add_argument("--options", nargs="+", action="append", default=[], metavar="KEY=VALUE",
+                        help="a set of XLA compile options (repeatable)")
     parser.add_argument("--dump", nargs=2, metavar=("TREE", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.dump:
-        return dump(*args.dump, args.kind, args.size, not args.no_clip)
+        return dump(*args.dump, args.kind, args.size, not args.no_clip, args.vjp)
     if not args.trees:
         parser.error("--trees is required")
 
@@ -88,26 +121,32 @@ def main():
     backend = xla_bridge.get_backend("cpu")
     devices = xla_client.DeviceList(tuple(backend.local_devices()[:1]))
 
-    def compile_text(text):
+    option_sets = [{}] + [{k: option_value(v) for k, v in (o.split("=", 1) for o in group)} for group in args.options]
+
+    def compile_text(text, overrides):
         with mlir.make_ir_context():
-            return backend.compile_and_load(ir.Module.parse(text), devices, compiler.get_compile_options(1, 1))
+            module = ir.Module.parse(text)
+            return backend.compile_and_load(module, devices, compiler.get_compile_options(1, 1, env_options_overrides=overrides))
 
     with tempfile.TemporaryDirectory() as tmp:
-        trees, texts = {}, {}
+        trees, texts, overrides = {}, {}, {}  # by row: trace and lower seconds, program texts, options
         for i, tree in enumerate(args.trees):
-            trees[tree] = lowered_text(tree, Path(tmp, f"{i}.mlir"), args, "raise")
+            timed = lowered_text(tree, Path(tmp, f"{i}.mlir"), args, "raise")
             lowered_text(tree, Path(tmp, f"{i}.nan.mlir"), args, "nan")
-            texts[tree] = Path(tmp, f"{i}.mlir").read_text(), Path(tmp, f"{i}.nan.mlir").read_text()
+            text = Path(tmp, f"{i}.mlir").read_text(), Path(tmp, f"{i}.nan.mlir").read_text()
+            for group, row_options in zip([[]] + args.options, option_sets):
+                row = " ".join([tree, *group])
+                trees[row], texts[row], overrides[row] = timed, text, row_options
 
     _, inputs, _, _ = forward_pass(args.kind, args.size, not args.no_clip)
-    inputs = [jax.device_put(a) for a in inputs]
+    inputs = [jax.device_put(a) for a in (inputs[1:] if args.vjp else inputs)]
     compiles = {tree: [] for tree in trees}
     for _ in range(args.rounds):
         for tree in trees:
             t0, c0 = time.perf_counter(), time.process_time()
-            compile_text(texts[tree][0])
+            compile_text(texts[tree][0], overrides[tree])
             compiles[tree].append((time.perf_counter() - t0, time.process_time() - c0))
-    runs = {tree: compile_text(texts[tree][1]) for tree in trees}
+    runs = {tree: compile_text(texts[tree][1], overrides[tree]) for tree in trees}
     frames = {tree: np.asarray(exe.execute(inputs)[0]) for tree, exe in runs.items()}
     times = {tree: [] for tree in trees}
     for _ in range(args.rounds):
@@ -117,11 +156,11 @@ def main():
                 exe.execute(inputs)[0].block_until_ready()
                 times[tree].append(time.perf_counter() - t0)
 
-    clip = "" if args.no_clip else " clip=True"
-    print(f"{args.kind} {args.size}^2{clip}, {args.rounds} rounds, {len(trees)} trees in turn\n")
+    clip = ("" if args.no_clip else " clip=True") + (" VJP" if args.vjp else " forward")
+    print(f"{args.kind} {args.size}^2{clip}, {args.rounds} rounds, {len(trees)} programs in turn\n")
     print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | frame ms (median, p25) | same frame |")
     print("|---|---|---|---|---|---|---|")
-    first = frames[args.trees[0]]
+    first = frames[next(iter(trees))]
     for tree, (t, c) in ((tree, zip(*compiles[tree])) for tree in trees):
         t, c, ms = list(t), list(c), 1e3 * np.asarray(times[tree])
         print(

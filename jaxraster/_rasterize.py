@@ -186,18 +186,6 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 
-def _cofactors(tri_clip: Float[Array, "F 3 4"]) -> Float[Array, "3 3 F"]:
-    """`[i] = (a_i, b_i, c_i)`, `(F,)` each, for `i = 0, 1, 2`: the cofactors of `_fragments`, in one
-    array (one kernel, not nine)."""
-    x, y, ww = tri_clip[:, :, 0], tri_clip[:, :, 1], tri_clip[:, :, 3]
-    out = []
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        out.append(jnp.stack([y[:, j] * ww[:, k] - y[:, k] * ww[:, j], x[:, k] * ww[:, j] - x[:, j] * ww[:, k],
-                              x[:, j] * y[:, k] - x[:, k] * y[:, j]]))
-    return jnp.stack(out)
-
-
 def _fragments(
     sub_id: Int[Array, "H W"], tri_clip: Float[Array, "F 3 4"], sub: _SubTriangles, resolution
 ) -> Fragments:
@@ -214,12 +202,23 @@ def _fragments(
     xc, yc = pixel_centres(resolution, tri_clip.dtype)
     xn, yn = (2 * xc - w) / w, (h - 2 * yc) / h  # NDC of pixel centres, correctly rounded
     # Cramer's rule on [x; y; w] lambda = (xn, yn, 1): perspective-correct barycentrics, valid for any w.
-    # lambda_i = xn a_i + yn b_i + c_i with the cofactors a, b, c of the triangle's matrix.
-    # Once per triangle into memory: fused into the gathers, they would be recomputed per pixel.
-    cofactors = computed_once(_cofactors, tri_clip, tri_clip)
+    # With the vertices taken relative to the pixel centre, u_i = (x_i - xn w_i, y_i - yn w_i), it is
+    # lambda_i = u_j x u_k ((i, j, k) cyclic): the sub-triangles' areas, as in screen space. The
+    # cofactor form xn a_i + yn b_i + c_i is the same in exact arithmetic, but its terms are the size
+    # of the vertices' coordinates and cancel down to the triangle's: in float32 a small triangle away
+    # from the centre came out up to 3e-3 off; now 5e-7 (experiments/accuracy_bary.py,
+    # tests/test_accuracy.py). Here the error is that of u.
+    # The corners' (x, y, w) as `(3, 3, F)` rows, one kernel: gathers from them are contiguous.
+    xyw = computed_once(lambda: jnp.stack([tri_clip[:, :, c].T for c in (0, 1, 3)], 1), tri_clip)
+
+    def lambdas():
+        u = [(x[f] - xn * ww[f], y[f] - yn * ww[f]) for x, y, ww in xyw]
+        cross = lambda j, k: u[j][0] * u[k][1] - u[k][0] * u[j][1]
+        return jnp.stack([cross((i + 1) % 3, (i + 2) % 3) for i in range(3)])
+
     # In (3, H, W) memory: fused into the stacked output, each channel would gather and compute all three
     # again (for the normalizing sum). Keyed on `tri_clip`, as `area` below.
-    lam = computed_once(lambda: jnp.stack([xn * a[f] + yn * b[f] + c[f] for a, b, c in cofactors]), tri_clip)
+    lam = computed_once(lambdas, tri_clip)
     total = lam[0] + lam[1] + lam[2]
     bary = jnp.stack([safe_div(lam_i, total) for lam_i in lam], axis=-1)
     # Screen-affine barycentrics inside the sub-triangle (areas of the sub-triangles the pixel centre
