@@ -10,3 +10,12 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 def x64():
     with jax.enable_x64(True):
         yield
+
+
+@pytest.fixture(autouse=True, scope="module")
+def release_compiled_programs():
+    """Drop JAX's compiled programs after each module. XLA:CPU maps memory for every kernel of every
+    program it keeps, and the whole suite in one process (without `-n`) passed the kernel's limit of
+    65,530 maps (`vm.max_map_count`) in `test_gradient_contract.py`, where XLA aborted."""
+    yield
+    jax.clear_caches()
