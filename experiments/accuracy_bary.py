@@ -68,8 +68,8 @@ def main():
         resolution = (256, 256) if kind == "patch" else (args.size, args.size)
         pos64, faces = clip_positions(kind)
         pos32 = pos64.astype(np.float32)
-        ids = np.asarray(jax.jit(lambda p: jr.rasterize(p, faces, resolution=resolution).triangle_id)(pos32))
-        bary = np.asarray(jax.jit(lambda p: jr.rasterize(p, faces, resolution=resolution).bary)(jnp.asarray(pos32)))
+        frags = jax.jit(lambda p: jr.rasterize(p, faces, resolution=resolution))(jnp.asarray(pos32))
+        ids, bary = np.asarray(frags.triangle_id), np.asarray(frags.bary)
         pixels, want = _bary_float64(pos32[faces], ids, resolution)
         _, exact = _bary_float64(pos64[faces], ids, resolution)
         rows = [("rasterize, float32", bary[pixels]),

@@ -114,6 +114,17 @@ def forward_pass(kind: str, size: int, clip: bool = True):
     return shade, (jnp.asarray(pos), jnp.asarray(colors), jnp.array(LIGHT)), faces, vp
 
 
+def vjp_program(shade, positions, size: int):
+    """The benchmark's VJP, `(colors, light) -> (d loss / d colors, d loss / d light)` (not jitted): the
+    gradient of an L2 image loss against a black image, at fixed `positions`."""
+    import jax
+    import jax.numpy as jnp
+
+    target = jnp.zeros((size, size, 3))
+    loss = lambda colors, light: jnp.mean((shade(positions, colors, light) - target) ** 2)
+    return jax.grad(loss, argnums=(0, 1))
+
+
 def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | None = None, clip: bool = True) -> dict:
     """Time jaxraster on one configuration (called in a fresh process), with `reuse_freed_memory` or
     glibc's default `malloc`, and with `rasterize(..., clip=clip)`; save the forward image (H, W, 3) to
@@ -128,10 +139,8 @@ def run_one(kind: str, size: int, repeats: int, reuse: bool, image_path: Path | 
 
     shade, args, faces, vp = forward_pass(kind, size, clip)
     resolution = (size, size)
-    target = jnp.zeros((size, size, 3))
     forward = jax.jit(shade)
-    loss = lambda c, light: jnp.mean((shade(args[0], c, light) - target) ** 2)
-    vjp = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    vjp = jax.jit(vjp_program(shade, args[0], size))
 
     def median_ms(fn, *a):
         times = []

@@ -19,7 +19,8 @@ forward pass in a subprocess of its own, and this process then compiles the lowe
 Tracing and lowering are timed once per tree, in its subprocess.
 
 Run: `python experiments/compare_compile.py --trees ../main . --rounds 12` (`--kind`, `--size`,
-`--no-clip` as in `profile_compile.py`; `--vjp`; `--options`). It uses JAX's private compile entry points (`jax._src`).
+`--no-clip` as in `profile_compile.py`; `--vjp`; `--options`). It uses JAX's private compile entry
+points (`jax._src`).
 """
 
 import argparse
@@ -43,12 +44,12 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> No
     import jax
 
     import jaxraster
-    from bench_raster import forward_pass
+    from bench_raster import forward_pass, vjp_program
 
     assert Path(jaxraster.__file__).resolve().is_relative_to(Path(tree).resolve()), jaxraster.__file__
     jaxraster.set_input_checks(os.environ["CHECKS"])
     shade, inputs, _, _ = forward_pass(kind, size, clip)
-    fn = vjp_of(shade, inputs, size) if vjp else shade
+    fn = vjp_program(shade, inputs[0], size) if vjp else shade
     inputs = inputs[1:] if vjp else inputs
     t0 = time.perf_counter()
     traced = jax.jit(fn).trace(*inputs)
@@ -57,15 +58,6 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> No
     t2 = time.perf_counter()
     Path(out).write_text(lowered.as_text())
     print(json.dumps({"trace_s": t1 - t0, "lower_s": t2 - t1}))
-
-
-def vjp_of(shade, inputs, size: int):
-    """`bench_raster.py`'s VJP program: the gradient of an L2 image loss w.r.t. colours and light."""
-    import jax
-    import jax.numpy as jnp
-
-    loss = lambda colors, light: jnp.mean((shade(inputs[0], colors, light) - jnp.zeros((size, size, 3))) ** 2)
-    return jax.grad(loss, argnums=(0, 1))
 
 
 def lowered_text(tree: str, out: Path, args, checks: str) -> dict:
@@ -92,7 +84,7 @@ def option_value(text: str):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trees", nargs="+", help="source trees, each holding jaxraster/ (two or more)")
+    parser.add_argument("--trees", nargs="+", help="source trees, each holding jaxraster/")
     parser.add_argument("--rounds", type=int, default=12)
     parser.add_argument("--kind", default="ico5")
     parser.add_argument("--size", type=int, default=512)
@@ -125,8 +117,8 @@ def main():
 
     def compile_text(text, overrides):
         with mlir.make_ir_context():
-            module = ir.Module.parse(text)
-            return backend.compile_and_load(module, devices, compiler.get_compile_options(1, 1, env_options_overrides=overrides))
+            options = compiler.get_compile_options(1, 1, env_options_overrides=overrides)
+            return backend.compile_and_load(ir.Module.parse(text), devices, options)
 
     with tempfile.TemporaryDirectory() as tmp:
         trees, texts, overrides = {}, {}, {}  # by row: trace and lower seconds, program texts, options

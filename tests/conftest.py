@@ -15,7 +15,7 @@ def x64():
 @pytest.fixture(autouse=True, scope="module")
 def release_compiled_programs():
     """Drop JAX's compiled programs after each module. XLA:CPU maps memory for every kernel of every
-    program it keeps, and the whole suite in one process (without `-n`) passed the kernel's limit of
-    65,530 maps (`vm.max_map_count`) in `test_gradient_contract.py`, where XLA aborted."""
+    program it keeps, and the suite in one process (without `-n`) reached the kernel's limit of 65,530
+    maps (`vm.max_map_count`) in `test_gradient_contract.py`, where XLA aborted."""
     yield
     jax.clear_caches()
