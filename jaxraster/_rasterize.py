@@ -122,9 +122,16 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     rows = max(num, MAX_SUB * chunk)
     groups = -(-(1 + -(-num // chunk)) // _GROUP)
     n_clip = count_true(outside)
-    # A sort, not a running sum: a few kernels, not a chain of them; run only where some need clipping.
-    sort = lambda: jnp.argsort(~outside, stable=True).astype(jnp.int32)
-    order = jax.lax.cond(n_clip > 0, sort, lambda: jnp.arange(num, dtype=jnp.int32))
+    # The triangles to clip first, each part in index order: a sort, not a running sum (a few kernels,
+    # not a chain of them), run only where some need clipping. One operand of distinct int32 keys, not
+    # `argsort`'s stable sort of (flag, index) pairs: 0.5 against 4.6 ms at 20k triangles.
+    iota = jnp.arange(num, dtype=jnp.int32)
+
+    def sort():
+        order = jax.lax.sort(jnp.where(outside, 0, num) + iota)
+        return jnp.where(order >= num, order - num, order)
+
+    order = jax.lax.cond(n_clip > 0, sort, lambda: iota)
     place = jnp.arange(groups * _GROUP * chunk, dtype=jnp.int32)
     order = jnp.where(place < n_clip, jnp.pad(order, (0, place.shape[0] - num)), num)  # `F`: padding, dropped
     active = lambda i: (i == 0) | ((i - 1) * chunk < n_clip)
