@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._safe import safe_div, stable_mul
+from ._xla import any_true
 
 GUARD_PX = 2**17  # pixels of guard band on every side of the viewport
 MAX_SUB = 6  # sub-triangles per input triangle after clipping against 5 planes
@@ -41,10 +42,10 @@ def _distance(verts: Float[Array, "*S 7"], plane: Float[Array, "4"]) -> Float[Ar
     return ((products[..., 0] + products[..., 1]) + products[..., 2]) + products[..., 3]
 
 
-def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], plane: Float[Array, "4"]) -> tuple:
-    """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `plane . v >= 0`."""
+def _clip_against(verts: Float[Array, "F K 7"], count: Int[Array, " F"], d: Float[Array, "F K"]) -> tuple:
+    """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]` by `plane . v >= 0`, given
+    the vertices' distances `d` to the plane (`_distance`)."""
     num, k, _ = verts.shape
-    d = _distance(verts, plane)
     idx = jnp.arange(k, dtype=jnp.int32)[None, :]
     valid = idx < count[:, None]
     wrap = (idx + 1 >= count[:, None])[..., None]  # the last vertex's successor is the first
@@ -112,8 +113,17 @@ def clip_polygons(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int]) 
     unchanged, bit for bit: `unclipped_polygons`.
     """
     polygons, count = unclipped_polygons(tri_clip)
-    # One loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices).
-    step = lambda carry, plane: (_clip_against(*carry, plane), None)
+    k = polygons.shape[1]
+
+    def step(carry, plane):  # one loop body for the five planes (a polygon never exceeds 3 + 5 = 8 vertices)
+        verts, count = carry
+        d = _distance(verts, plane)
+        # A plane with every vertex inside (as the clipper decides it, NaN outside) changes nothing:
+        # the polygons come back as they are, bit for bit (their unused vertices are zeros either
+        # way). Skipped: most frames clip against the near plane only.
+        outside = (jnp.arange(k)[None, :] < count[:, None]) & ~(d >= 0)
+        return jax.lax.cond(any_true(outside), lambda: _clip_against(verts, count, d), lambda: carry), None
+
     (polygons, count), _ = jax.lax.scan(step, (polygons, count), _clip_planes(resolution))
     return polygons, count
 

@@ -8,7 +8,16 @@ import pytest
 
 import jaxraster as jr
 from jaxraster import _rasterize
-from jaxraster._clip import MAX_SUB, _clip_planes, _distance, clip_mask, clip_polygons, cull_mask
+from jaxraster._clip import (
+    MAX_SUB,
+    _clip_against,
+    _clip_planes,
+    _distance,
+    clip_mask,
+    clip_polygons,
+    cull_mask,
+    unclipped_polygons,
+)
 
 RES = (37, 53)
 
@@ -67,6 +76,42 @@ def test_culled_triangles_clip_to_nothing(request, dtype):
     empty = np.asarray(clip_polygons(tri, RES)[1]) == 0
     assert culled.sum() > 0.9 * empty.sum() > 100
     assert not (culled & ~empty).any()
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, dtype):
+    """`clip_polygons` skips a plane with no vertex outside it; clipping against every plane regardless
+    gives the same polygons, bit for bit: on triangles of vertices on the planes and one ulp to either
+    side, on triangles that only the near plane clips, and on triangles that none does."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    rng = np.random.default_rng(2)
+    verts = _about_the_planes(rng, dtype)
+    hard = verts[rng.integers(0, verts.shape[0], (3000, 3))]
+    inside = jnp.asarray(_soup(2, n=200, dtype=dtype)[0].reshape(200, 3, 4))
+    near = inside.at[:100, 0, 3].set(-0.3)  # a vertex behind the camera
+    planes = _clip_planes(RES)
+
+    @jax.jit
+    def every_plane(tri):
+        polygons, count = unclipped_polygons(tri)
+        for plane in planes:
+            polygons, count = _clip_against(polygons, count, _distance(polygons, plane))
+        return polygons, count
+
+    # One triangle at a time (`lax.map`: the skip is decided per call, and under `vmap` a `cond` runs
+    # both branches), then whole sets.
+    alone = lambda t: jax.tree.map(lambda a: a[0], clip_polygons(t[None], RES))
+    one_by_one = jax.jit(lambda tri: jax.lax.map(alone, tri))
+    want, got = every_plane(hard), one_by_one(hard)
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), np.asarray(want[0]).view(np.uint8))
+    for tri in (hard, near, inside):
+        want, got = every_plane(tri), jax.jit(clip_polygons, static_argnums=1)(tri, RES)
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), np.asarray(want[0]).view(np.uint8))
+    assert (np.asarray(want[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
+    assert np.asarray(clip_mask(near, RES))[:100].all()
 
 
 def test_triangles_wholly_outside_a_plane_change_nothing():
