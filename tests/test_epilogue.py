@@ -103,14 +103,13 @@ def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, 
     # both branches), then whole sets.
     alone = lambda t: jax.tree.map(lambda a: a[0], clip_polygons(t[None], RES))
     one_by_one = jax.jit(lambda tri: jax.lax.map(alone, tri))
-    want, got = every_plane(hard), one_by_one(hard)
-    np.testing.assert_array_equal(got[1], want[1])
-    np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), np.asarray(want[0]).view(np.uint8))
-    for tri in (hard, near, inside):
-        want, got = every_plane(tri), jax.jit(clip_polygons, static_argnums=1)(tri, RES)
-        np.testing.assert_array_equal(got[1], want[1])
-        np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), np.asarray(want[0]).view(np.uint8))
-    assert (np.asarray(want[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
+    at_once = jax.jit(clip_polygons, static_argnums=1)
+    runs = [(hard, one_by_one(hard))] + [(tri, at_once(tri, RES)) for tri in (hard, near, inside)]
+    for tri, (polygons, count) in runs:
+        want_polygons, want_count = every_plane(tri)
+        np.testing.assert_array_equal(count, want_count)
+        np.testing.assert_array_equal(np.asarray(polygons).view(np.uint8), np.asarray(want_polygons).view(np.uint8))
+    assert (np.asarray(every_plane(inside)[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
     assert np.asarray(clip_mask(near, RES))[:100].all()
 
 
