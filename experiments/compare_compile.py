@@ -19,7 +19,8 @@ forward pass in a subprocess of its own, and this process then compiles the lowe
 Tracing and lowering are timed once per tree, in its subprocess.
 
 Run: `python experiments/compare_compile.py --trees ../main . --rounds 12` (`--kind`, `--size`,
-`--no-clip` as in `profile_compile.py`; `--vjp`; `--options`). It uses JAX's private compile entry
+`--no-clip` as in `profile_compile.py`; `--vjp`; `--options`; `--frame-rounds` for more frames than
+compiles). It uses JAX's private compile entry
 points (`jax._src`).
 """
 
@@ -86,6 +87,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--trees", nargs="+", help="source trees, each holding jaxraster/")
     parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--frame-rounds", type=int, help="rounds of frames, 10 per program each (default: --rounds)")
     parser.add_argument("--kind", default="ico5")
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--no-clip", action="store_true")
@@ -141,7 +143,7 @@ def main():
     runs = {tree: compile_text(texts[tree][1], overrides[tree]) for tree in trees}
     frames = {tree: np.asarray(exe.execute(inputs)[0]) for tree, exe in runs.items()}
     times = {tree: [] for tree in trees}
-    for _ in range(args.rounds):
+    for _ in range(args.frame_rounds or args.rounds):
         for tree, exe in runs.items():
             for _ in range(10):
                 t0 = time.perf_counter()

@@ -161,19 +161,27 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             win = computed_once(lambda: _window(corners, resolution), corners)
             table = fan_setup(corners, win, exists)
 
-            def put_slot_0(state):
-                tables, polygons, window = state
-                at_0 = lambda a, r: jax.lax.dynamic_update_slice_in_dim(a, r[: a.shape[0]], 0, 0)
-                return jax.tree.map(at_0, tables, table), polygons, at_0(window, win[:num])
+            # The table rows that the step's rows go to, one scatter for every step (a write in a cond's
+            # branch copied the whole tables first, and each branch's write was kernels of its own): slot
+            # 0 of each triangle at step 0, the fan slots of the clipped triangles after it (slot-major);
+            # past the end, dropped, for padding.
+            drop = MAX_SUB * num
+            slot_rows = jnp.arange(MAX_SUB, dtype=jnp.int32)[:, None] * num
+            fans = jnp.where(f[None, :] < num, slot_rows + f[None, :], drop).reshape(-1)
+            fans = jnp.pad(fans, (0, rows - fans.shape[0]), constant_values=drop)
+            r = jnp.arange(rows, dtype=jnp.int32)
+            target = jnp.where(i == 0, jnp.where(r < num, r, drop), fans)
+            tables, polygons, window = state
+            put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)  # distinct rows
+            tables = jax.tree.map(lambda a, r: put(a, target, r), tables, table)
 
-            def put_fans(state):
-                tables, polygons, window = state
-                s = jnp.where(f[None, :] < num, jnp.arange(MAX_SUB)[:, None] * num, MAX_SUB * num) + f[None, :]
-                put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)  # distinct rows
-                tables = jax.tree.map(lambda a, r: put(a, s.reshape(-1), r[: MAX_SUB * chunk]), tables, table)
-                return tables, put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution))
+            def put_polygons(polygons, window):  # the clipped triangles' polygons and their window
+                return put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution))
 
-            return jax.lax.cond(i == 0, put_slot_0, put_fans, state)
+            def put_window(polygons, window):  # step 0: the triangles' window
+                return polygons, jax.lax.dynamic_update_slice_in_dim(window, win[:num], 0, 0)
+
+            return tables, *jax.lax.cond(i == 0, put_window, put_polygons, polygons, window)
 
         return jax.lax.cond(active(i), run, lambda a: a, state)
 

@@ -235,16 +235,19 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     too_many = n_jobs_float > _MAX_JOBS - 4 * block
     total = jnp.where(too_many, 0, n_jobs)
     assert tile_h <= 4 and tile_h + tile_w <= 12, "tile_threshold holds for i <= 3 rows, i + j <= 10 steps"
-    slot = jnp.arange(jobs, dtype=jnp.int32)
-    step_r, step_c = (jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)
+    # Index ranges made in the loop body where they are used: closed over, each would be a loop operand
+    # in memory, a kernel of its own.
+    job_slots = lambda: jnp.arange(jobs, dtype=jnp.int32)
+    steps = lambda: tuple(jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)  # rows, columns
 
     def block_jobs(first):
         """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
-        their ends, the edges' directions and thresholds at the first centre (`tile_threshold`), and
-        the depth plane."""
+        their ends, the edges' directions and thresholds at the first centre (`tile_threshold`; `(jobs,
+        3)`, the three edges in one array: an array is a kernel), and the depth plane."""
         # The member each job belongs to: mark where the members after the one open at `first` start
         # (a block of `jobs` jobs meets at most `jobs` of them; the end of one is the start of the
         # next), take the running maximum, offset by the open one.
+        slot = job_slots()
         open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
         opens = jax.lax.dynamic_slice(ends, (open_at_first,), (jobs,)) - first  # members open + 1 + slot, > 0
         mark = jnp.zeros(jobs, jnp.int32).at[opens].set(slot + 1, mode="drop")
@@ -260,19 +263,19 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         col_end = jnp.where(first + slot < total, c0 + cols, 0)
         px0, py0 = SUBPIXEL * col0 + SUBPIXEL // 2, SUBPIXEL * row0 + SUBPIXEL // 2
         dx, dy, owns = e.dx, e.dy, e.owns
-        thresholds = [
-            tile_threshold(dx[:, k], dy[:, k], px0 - e.xa[:, k], py0 - e.ya[:, k], owns[:, k]) for k in range(3)
-        ]
+        thresholds = tile_threshold(dx, dy, px0[:, None] - e.xa, py0[:, None] - e.ya, owns)
         return s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]
 
     def job_terms(job):
         """Per job, its `(jobs, tile_h)` pixel rows and `(jobs, tile_w)` columns, whether they are in the
-        box, and the separable terms of the edge tests (`inside(i, j) = rows_k[i] > cols_k[j]`, from
-        `dx i - dy j > T`; `T` on the shorter side, in int32 range) and of the depth plane."""
+        box, and the separable terms of the edge tests, `(jobs, 3, tile_h)` and `(jobs, 3, tile_w)` for
+        the three edges (`inside(i, j) = rows_k[i] > cols_k[j]`, from `dx i - dy j > T`; `T` on the
+        shorter side, in int32 range) and of the depth plane."""
         s, col0, row0, col_end, row_end, dx, dy, thresholds, plane = job
+        step_r, step_c = steps()
         col, row = col0[:, None] + step_c, row0[:, None] + step_r
-        rows_k = [dx[:, k, None] * step_r - thresholds[k][:, None] for k in range(3)]
-        cols_k = [dy[:, k, None] * step_c for k in range(3)]
+        rows_k = dx[..., None] * step_r[:, None] - thresholds[..., None]
+        cols_k = dy[..., None] * step_c[:, None]
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
         return s, row, col, row < row_end[:, None], col < col_end[:, None], rows_k, cols_k, plane, dz_col, dz_row
@@ -284,7 +287,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row = job
         inside = ok_row[:, :, None] & ok_col[:, None, :]
         for k in range(3):
-            inside &= rows_k[k][:, :, None] > cols_k[k][:, None, :]
+            inside &= rows_k[:, k, :, None] > cols_k[:, k, None, :]
         z = plane_sum(plane[:, 0, None, None], dz_col[:, None, :], dz_row[:, :, None])
         if reach2 is not None:  # outside: the depth of the nearest point of the triangle
             corner = lambda a, k: a[s, k, None, None].astype(plane.dtype) / SUBPIXEL  # (jobs, 1, 1), pixels

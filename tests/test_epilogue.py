@@ -19,6 +19,8 @@ from jaxraster._clip import (
     unclipped_polygons,
 )
 
+from reference import stable_mul_np
+
 RES = (37, 53)
 
 
@@ -111,6 +113,66 @@ def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, 
         np.testing.assert_array_equal(np.asarray(polygons).view(np.uint8), np.asarray(want_polygons).view(np.uint8))
     assert (np.asarray(every_plane(inside)[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
     assert np.asarray(clip_mask(near, RES))[:100].all()
+
+
+def _clip_step_np(verts, count, d):
+    """One Sutherland-Hodgman step, polygon by polygon and vertex by vertex, in numpy of the polygons'
+    dtype: each vertex inside the plane (`d >= 0`), then the crossing of its edge to the next vertex
+    where that edge crosses, interpolated from its inside end as `v_in + t (v_out - v_in)` with
+    `t = d_in / (d_in - d_out)` (0 where the difference is below the smallest normal)."""
+    out, n = np.zeros_like(verts), np.zeros(len(count), np.int32)
+    for f, c in enumerate(count):
+        emitted = []
+        for i in range(c):
+            a, b, da, db = verts[f, i], verts[f, (i + 1) % c], d[f, i], d[f, (i + 1) % c]
+            if da >= 0:
+                emitted.append(a)
+            if (da >= 0) != (db >= 0):
+                v_in, v_out, d_in, d_out = (a, b, da, db) if da >= 0 else (b, a, db, da)
+                den = d_in - d_out
+                t = d_in / den if abs(den) > np.finfo(verts.dtype).tiny else verts.dtype.type(0)
+                emitted.append(v_in + stable_mul_np(np.full_like(v_in, t), v_out - v_in))
+        out[f, : len(emitted)], n[f] = np.reshape(emitted, (-1, verts.shape[2])), len(emitted)
+    return out, n
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_clip_step_is_sutherland_hodgman(request, dtype):
+    """`_clip_against` gives the incremental algorithm's polygons and counts, bit for bit: through the
+    five planes in turn, on triangles of vertices on the planes and one ulp to either side (counts 0
+    to 6), and on random polygons of 0 to 7 vertices with distances of +-0, exact ties and both signs."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    rng = np.random.default_rng(5)
+    verts = np.asarray(_about_the_planes(rng, dtype))
+    # Subnormal coordinates (the ulps next to 0) as zeros of their sign: XLA:CPU flushes them.
+    verts = np.where(np.abs(verts) < np.finfo(verts.dtype).tiny, np.copysign(0, verts), verts)
+    polygons, count = unclipped_polygons(jnp.asarray(verts[rng.integers(0, verts.shape[0], (1500, 3))]))
+    step = jax.jit(_clip_against)
+    seen = set()
+    for plane in _clip_planes(RES):
+        d = _distance(polygons, plane)
+        want = _clip_step_np(*(np.asarray(a) for a in (polygons, count, d)))
+        polygons, count = step(polygons, count, d)
+        np.testing.assert_array_equal(count, want[1])
+        np.testing.assert_array_equal(np.asarray(polygons).view(np.uint8), want[0].view(np.uint8))
+        seen |= set(np.asarray(count).tolist())
+    assert {0, 3, 4, 5}.issubset(seen), seen
+    # Random polygons of every count that can gain a vertex (up to 7: a clipped triangle has at most 8),
+    # with the distances of a convex polygon (the sign changes at most twice around it) on a coarse
+    # grid: exact ties, and zeros of both signs.
+    n = 800
+    polygons = jnp.asarray(rng.normal(size=(n, 8, 7)), dtype)
+    count = rng.choice([0, 3, 4, 5, 6, 7], n)
+    angle = 2 * np.pi * np.arange(8) / np.maximum(count, 1)[:, None] + rng.uniform(0, 2 * np.pi, (n, 1))
+    d = np.round(4 * (np.cos(angle) + rng.uniform(-1.2, 1.2, (n, 1)))) / 4
+    d = np.where((d == 0) & (rng.random((n, 8)) < 0.5), -0.0, d)
+    polygons, count, d = polygons, jnp.asarray(count, jnp.int32), jnp.asarray(d, dtype)
+    got = step(polygons, count, d)
+    want = _clip_step_np(*(np.asarray(a) for a in (polygons, count, d)))
+    assert int(want[1].max()) == 8
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), want[0].view(np.uint8))
 
 
 def test_triangles_wholly_outside_a_plane_change_nothing():
