@@ -70,8 +70,8 @@ def _rank(s: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
 
 def _unrank(rank: Int[Array, "*N"], tris: int, slots: int) -> Int[Array, "*N"]:
     """The sub-triangles of tie ranks `rank >= 0`: `_rank`'s inverse."""
-    slots = jnp.asarray(slots, rank.dtype)
-    return jax.lax.rem(rank, slots) * tris + jax.lax.div(rank, slots)
+    triangle = jax.lax.div(rank, jnp.asarray(slots, rank.dtype))
+    return (rank - triangle * slots) * tris + triangle  # one division: its remainder by a product
 
 
 def _divmod(q: Int[Array, "*N"], n: Int[Array, "*N"]) -> tuple[Int[Array, "*N"], Int[Array, "*N"]]:

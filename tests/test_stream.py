@@ -9,7 +9,7 @@ import trimesh
 import jaxraster as jr
 from jaxraster._clip import clip_mask, clip_polygons
 from jaxraster._rasterize import rasterize_reference
-from jaxraster._visibility import _BLOCK, _divmod, depth_key
+from jaxraster._visibility import _BLOCK, _divmod, _rank, _unrank, depth_key
 
 
 def _assert_same(pos, faces, resolution, **kw):
@@ -30,6 +30,17 @@ def _random_soup(seed, n, spread, size):
     w = rng.uniform(0.5, 2.0, size=(n, 3, 1))
     pos = np.concatenate([xy * w, z * w, w], -1).reshape(-1, 4).astype(np.float32)
     return pos, np.arange(3 * n).reshape(n, 3)
+
+
+@pytest.mark.parametrize("tris, slots", [(1, 1), (7, 1), (5, 6), (1000, 6), (20480, 6)])
+def test_rank_orders_by_triangle_then_slot(tris, slots):
+    """`_rank` of sub-triangle `s = slot T + triangle` is `triangle slots + slot`, and `_unrank`
+    inverts it: on every sub-triangle, against the definitions in plain Python."""
+    s = np.arange(tris * slots)
+    want = [(i % tris) * slots + i // tris for i in s.tolist()]
+    rank = np.asarray(_rank(jnp.asarray(s, jnp.int32), tris, slots))
+    np.testing.assert_array_equal(rank, want)
+    np.testing.assert_array_equal(np.asarray(_unrank(jnp.asarray(rank, jnp.int32), tris, slots)), s)
 
 
 @pytest.mark.parametrize("size", [0.01, 0.05, 0.3, 2.0])
