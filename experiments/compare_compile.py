@@ -20,8 +20,7 @@ Tracing and lowering are timed once per tree, in its subprocess.
 
 Run: `python experiments/compare_compile.py --trees ../main . --rounds 12` (`--kind`, `--size`,
 `--no-clip` as in `profile_compile.py`; `--vjp`; `--options`; `--frame-rounds` for more frames than
-compiles). It uses JAX's private compile entry
-points (`jax._src`).
+compiles). It uses JAX's private compile entry points (`jax._src`).
 """
 
 import argparse

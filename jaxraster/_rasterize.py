@@ -169,11 +169,11 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             slot_rows = jnp.arange(MAX_SUB, dtype=jnp.int32)[:, None] * num
             fans = jnp.where(f[None, :] < num, slot_rows + f[None, :], drop).reshape(-1)
             fans = jnp.pad(fans, (0, rows - fans.shape[0]), constant_values=drop)
-            r = jnp.arange(rows, dtype=jnp.int32)
-            target = jnp.where(i == 0, jnp.where(r < num, r, drop), fans)
+            row = jnp.arange(rows, dtype=jnp.int32)
+            target = jnp.where(i == 0, jnp.where(row < num, row, drop), fans)
             tables, polygons, window = state
-            put = lambda a, i, r: a.at[i].set(r, mode="drop", unique_indices=True)  # distinct rows
-            tables = jax.tree.map(lambda a, r: put(a, target, r), tables, table)
+            put = lambda a, at, new: a.at[at].set(new, mode="drop", unique_indices=True)  # distinct rows
+            tables = jax.tree.map(lambda a, new: put(a, target, new), tables, table)
 
             def put_polygons(polygons, window):  # the clipped triangles' polygons and their window
                 return put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution))

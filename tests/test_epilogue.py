@@ -167,7 +167,7 @@ def test_clip_step_is_sutherland_hodgman(request, dtype):
     angle = 2 * np.pi * np.arange(8) / np.maximum(count, 1)[:, None] + rng.uniform(0, 2 * np.pi, (n, 1))
     d = np.round(4 * (np.cos(angle) + rng.uniform(-1.2, 1.2, (n, 1)))) / 4
     d = np.where((d == 0) & (rng.random((n, 8)) < 0.5), -0.0, d)
-    polygons, count, d = polygons, jnp.asarray(count, jnp.int32), jnp.asarray(d, dtype)
+    count, d = jnp.asarray(count, jnp.int32), jnp.asarray(d, dtype)
     got = step(polygons, count, d)
     want = _clip_step_np(*(np.asarray(a) for a in (polygons, count, d)))
     assert int(want[1].max()) == 8
