@@ -12,6 +12,8 @@ forward pass in a subprocess of its own, and this process then compiles the lowe
   and 25th percentile, and whether every tree gives the first tree's output, bit for bit.
 - `--vjp`: the benchmark's VJP program (the gradient of an L2 image loss with respect to the vertex
   colours and the light) instead of the forward pass; "same frame" compares the colours' gradient.
+  `--vjp geometry`: the gradient with respect to the vertex positions too (what a shape fit compiles);
+  "same frame" compares the positions' gradient.
 - `--options KEY=VALUE ...` (repeatable): a set of XLA compile options (as `jax.jit(...,
   compiler_options=...)`); each tree is then compiled and run without options and with each set, a row
   each.
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 
-def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> None:
+def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: str | None) -> None:
     """In a subprocess: lower the forward pass (or its VJP) with the jaxraster of `tree`, with the input
     checks of `$CHECKS`, and write its text to `out`."""
     sys.path.insert(0, str(Path(tree).resolve()))
@@ -49,8 +51,14 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> No
     assert Path(jaxraster.__file__).resolve().is_relative_to(Path(tree).resolve()), jaxraster.__file__
     jaxraster.set_input_checks(os.environ["CHECKS"])
     shade, inputs, _, _ = forward_pass(kind, size, clip)
-    fn = vjp_program(shade, inputs[0], size) if vjp else shade
-    inputs = inputs[1:] if vjp else inputs
+    if vjp == "geometry":
+        import jax.numpy as jnp
+
+        fn = jax.grad(lambda *a: jnp.mean(shade(*a) ** 2), argnums=(0, 1, 2))
+    elif vjp:
+        fn, inputs = vjp_program(shade, inputs[0], size), inputs[1:]
+    else:
+        fn = shade
     t0 = time.perf_counter()
     traced = jax.jit(fn).trace(*inputs)
     t1 = time.perf_counter()
@@ -63,7 +71,7 @@ def dump(tree: str, out: str, kind: str, size: int, clip: bool, vjp: bool) -> No
 def lowered_text(tree: str, out: Path, args, checks: str) -> dict:
     """Run `dump` for `tree` in a fresh process with `set_input_checks(checks)`; its trace and lower seconds."""
     cmd = [sys.executable, __file__, "--dump", tree, str(out), "--kind", args.kind, "--size", str(args.size)]
-    cmd += (["--no-clip"] if args.no_clip else []) + (["--vjp"] if args.vjp else [])
+    cmd += (["--no-clip"] if args.no_clip else []) + (["--vjp", args.vjp] if args.vjp else [])
     done = subprocess.run(cmd, env=dict(os.environ, CHECKS=checks), capture_output=True, text=True)
     if done.returncode:
         raise RuntimeError(f"lowering with {tree} failed:\n{done.stderr[-3000:]}")
@@ -90,7 +98,8 @@ def main():
     parser.add_argument("--kind", default="ico5")
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--no-clip", action="store_true")
-    parser.add_argument("--vjp", action="store_true", help="the VJP program instead of the forward pass")
+    parser.add_argument("--vjp", nargs="?", const="colors", choices=["colors", "geometry"],
+                        help="the VJP program instead of the forward pass (`geometry`: positions too)")
     parser.add_argument("--options", nargs="+", action="append", default=[], metavar="KEY=VALUE",
                         help="a set of XLA compile options (repeatable)")
     parser.add_argument("--dump", nargs=2, metavar=("TREE", "OUT"), help=argparse.SUPPRESS)
@@ -132,7 +141,7 @@ def main():
                 trees[row], texts[row], overrides[row] = timed, text, row_options
 
     _, inputs, _, _ = forward_pass(args.kind, args.size, not args.no_clip)
-    inputs = [jax.device_put(a) for a in (inputs[1:] if args.vjp else inputs)]
+    inputs = [jax.device_put(a) for a in (inputs[1:] if args.vjp == "colors" else inputs)]
     compiles = {tree: [] for tree in trees}
     for _ in range(args.rounds):
         for tree in trees:
@@ -149,7 +158,7 @@ def main():
                 exe.execute(inputs)[0].block_until_ready()
                 times[tree].append(time.perf_counter() - t0)
 
-    clip = ("" if args.no_clip else " clip=True") + (" VJP" if args.vjp else " forward")
+    clip = ("" if args.no_clip else " clip=True") + (f" VJP ({args.vjp})" if args.vjp else " forward")
     print(f"{args.kind} {args.size}^2{clip}, {args.rounds} rounds, {len(trees)} programs in turn\n")
     print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | frame ms (median, p25) | same frame |")
     print("|---|---|---|---|---|---|---|")

@@ -19,11 +19,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, checked_jit, error_if, mesh_or_error
-from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons
+from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons, vertex_derivatives
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
-from ._xla import any_true, computed_once, count_true
+from ._xla import any_true, computed_once, count_true, with_derivative_of
 
 _CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
 _GROUP = 16  # steps per group of the set-up loop: a group with nothing to clip is skipped at once
@@ -99,7 +99,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    polygons = unclipped_polygons(tri_clip)[0]
+    polygons, _, marks = unclipped_polygons(tri_clip)
     # Triangles wholly outside one clip plane (behind the camera, say) are dead without clipping.
     seen = ~cull_mask(tri_clip, resolution)
     outside = clip_mask(tri_clip, resolution) & seen  # the triangles that clipping cuts
@@ -113,6 +113,10 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         live = error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
+    # The loop runs without derivatives: differentiated, its steps' residuals and its transpose took
+    # as long to trace and lower as the rest of a gradient together. The polygons' derivatives come from
+    # their vertices' constraints after it (`vertex_derivatives`), and the depth's from `_fragments`.
+    differentiable, tri_clip = tri_clip, jax.lax.stop_gradient(tri_clip)
     # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
     # as itself (fan slot 0; the other slots stay dead), step i >= 1 clips chunk i - 1 of the triangles
     # that need it, sorted to the front (clipping costs microseconds per triangle; a triangle that needs
@@ -143,20 +147,20 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         f = jax.lax.dynamic_slice_in_dim(order, (i - 1) * chunk, chunk)
 
         def triangles():
-            return pad(tri_clip), pad(seen), jnp.zeros((chunk, 8, 7), tri_clip.dtype)
+            return pad(tri_clip), pad(seen), jnp.zeros((chunk, 8, 7), tri_clip.dtype), jnp.zeros((chunk, 8), jnp.int32)
 
         def clipped():
-            poly, count = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
+            poly, count, poly_marks = clip_polygons(tri_clip.at[f].get(mode="fill", fill_value=0), resolution)
             # All fan slots in the step's rows (slot-major): a loop over them costs kernels of its own.
             fans = jnp.concatenate([fan_corners(poly[..., :4], jnp.int32(k)) for k in range(MAX_SUB)])
             exists = (jnp.arange(MAX_SUB)[:, None] + 2 < count[None, :]).reshape(-1)
-            return pad(fans), pad(exists), poly
+            return pad(fans), pad(exists), poly, poly_marks
 
         return f, jax.lax.cond(i == 0, triangles, clipped)
 
     def step(i, state):
         def run(state):
-            f, (corners, exists, poly) = step_rows(i)
+            f, (corners, exists, poly, poly_marks) = step_rows(i)
             # In memory: fused, the window would be recomputed per column of the depth plane.
             win = computed_once(lambda: _window(corners, resolution), corners)
             table = fan_setup(corners, win, exists)
@@ -171,17 +175,17 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             fans = jnp.pad(fans, (0, rows - fans.shape[0]), constant_values=drop)
             row = jnp.arange(rows, dtype=jnp.int32)
             target = jnp.where(i == 0, jnp.where(row < num, row, drop), fans)
-            tables, polygons, window = state
+            tables, polygons, window, marks = state
             put = lambda a, at, new: a.at[at].set(new, mode="drop", unique_indices=True)  # distinct rows
             tables = jax.tree.map(lambda a, new: put(a, target, new), tables, table)
 
-            def put_polygons(polygons, window):  # the clipped triangles' polygons and their window
-                return put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution))
+            def put_polygons(polygons, window, marks):  # the clipped triangles' polygons and their window
+                return put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution)), put(marks, f, poly_marks)
 
-            def put_window(polygons, window):  # step 0: the triangles' window
-                return polygons, jax.lax.dynamic_update_slice_in_dim(window, win[:num], 0, 0)
+            def put_window(polygons, window, marks):  # step 0: the triangles' window
+                return polygons, jax.lax.dynamic_update_slice_in_dim(window, win[:num], 0, 0), marks
 
-            return tables, *jax.lax.cond(i == 0, put_window, put_polygons, polygons, window)
+            return tables, *jax.lax.cond(i == 0, put_window, put_polygons, polygons, window, marks)
 
         return jax.lax.cond(active(i), run, lambda a: a, state)
 
@@ -195,9 +199,9 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # The polygons and their window (step 0 writes the triangles') are only read by `bary_screen` and
     # soft coverage: where nobody reads them, XLA drops them from the loop.
     window = jnp.zeros((num, 8, 3), tri_clip.dtype)
-    # Loops of static length: reverse-mode differentiable (the polygons and window carry gradients).
-    state = jax.lax.fori_loop(0, groups, group, (dead, polygons, window))
-    (live, edges, plane), polygons, window = state
+    (live, edges, plane), polygons, window, marks = jax.lax.fori_loop(0, groups, group, (dead, polygons, window, marks))
+    derivatives = lambda t, marks: (v := vertex_derivatives(t, marks, resolution), _window(v[..., :4], resolution))
+    polygons, window = with_derivative_of(derivatives, (polygons, window), differentiable, marks)
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 
@@ -250,7 +254,12 @@ def _fragments(
     screen = [safe_div(area[i], total) for i in range(3)]
     vb = [[sub.vertices[:, 4 + m][c] for m in range(3)] for c in corners]
     bary_screen = jnp.stack([screen[0] * vb[0][m] + screen[1] * vb[1][m] + screen[2] * vb[2][m] for m in range(3)], -1)
+    # The depth plane's value (the z-test's), with the derivative of z / w at the triangle's point seen
+    # through the pixel, `sum(lambda z) / sum(lambda w)`: exact through clipping, whose set-up has none.
     depth = plane_depth(jnp.stack([sub.plane[:, m][s] for m in range(5)], axis=-1), xc, yc)
+    z, ww = ([tri_clip[:, i, c][f] for i in range(3)] for c in (2, 3))
+    dot = lambda lam, a: lam[0] * a[0] + lam[1] * a[1] + lam[2] * a[2]
+    depth = with_derivative_of(lambda lam, z, ww: 0.5 * safe_div(dot(lam, z), dot(lam, ww)) + 0.5, depth, lam, z, ww)
     return Fragments(
         triangle_id=jnp.where(hit, f, -1),
         bary=jnp.where(hit[..., None], bary, 0),

@@ -4,11 +4,15 @@ XLA:CPU fuses cheap producers into every consumer loop: a value computed once pe
 recomputed once per pixel, and a value read by three scatters is computed three times.
 `jax.lax.optimization_barrier` does not survive its pipeline; a `cond`'s branches are compiled apart.
 
+Its derivatives cost too: `with_derivative_of` keeps a value from a computation that has none (a loop
+that would otherwise be differentiated step by step) and gives it another function's derivative.
+
 It also allocates a compiled function's buffers afresh on every call, and glibc's `malloc` maps blocks
 above 32 MiB from the OS and unmaps them on free: every page of them faults again on the next call.
 """
 
 import ctypes
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -81,3 +85,18 @@ def reuse_freed_memory(limit: int = 2**30) -> bool:
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     # Blocks below `limit` come from the heap, and the heap is not trimmed back below it.
     return all([bool(mallopt(key, limit)) for key in (_M_MMAP_THRESHOLD, _M_TRIM_THRESHOLD)])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def with_derivative_of(fn, value: PyTree[Array], *args) -> PyTree[Array]:
+    """`value`, differentiated as `fn(*args)`, a function equal to it in exact arithmetic (a value
+    computed where derivatives would cost more, or without them). Only the derivative's program
+    evaluates `fn`; `value`'s own derivative is dropped."""
+    return value
+
+
+@with_derivative_of.defjvp
+def _with_derivative_of_jvp(fn, primals, tangents):
+    value, *args = primals
+    _, tangent = jax.jvp(fn, tuple(args), tuple(tangents[1:]))
+    return value, tangent

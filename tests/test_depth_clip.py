@@ -81,7 +81,7 @@ def test_tie_with_a_clipped_fan_triangle_goes_to_lower_id():
     second one (the same clip-space bits, so the same depth plane). Where they coincide the tie goes to
     triangle 0, although its second fan triangle comes after triangle 1's in memory."""
     tri = np.array([[-0.6, -0.5, -3.0, 1.0], [0.7, -0.4, 0.5, 1.0], [0.0, 0.8, 0.2, 1.0]], np.float32)
-    polygons, count = clip_polygons(jnp.asarray(tri[None]), RES)
+    polygons, count, _ = clip_polygons(jnp.asarray(tri[None]), RES)
     assert int(count[0]) == 4  # a fan of two triangles
     second = np.asarray(fan_corners(polygons, jnp.int32(1)))[0, :, :4]
     pos = np.concatenate([tri, second])

@@ -96,10 +96,10 @@ def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, 
 
     @jax.jit
     def every_plane(tri):
-        polygons, count = unclipped_polygons(tri)
-        for plane in planes:
-            polygons, count = _clip_against(polygons, count, _distance(polygons, plane))
-        return polygons, count
+        polygons, count, marks = unclipped_polygons(tri)
+        for number, plane in enumerate(planes):
+            polygons, marks, count = _clip_against(polygons, marks, count, _distance(polygons, plane), number)
+        return polygons, count, marks
 
     # One triangle at a time (`lax.map`: the skip is decided per call, and under `vmap` a `cond` runs
     # both branches), then whole sets.
@@ -107,33 +107,38 @@ def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, 
     one_by_one = jax.jit(lambda tri: jax.lax.map(alone, tri))
     at_once = jax.jit(clip_polygons, static_argnums=1)
     runs = [(hard, one_by_one(hard))] + [(tri, at_once(tri, RES)) for tri in (hard, near, inside)]
-    for tri, (polygons, count) in runs:
-        want_polygons, want_count = every_plane(tri)
+    for tri, (polygons, count, marks) in runs:
+        want_polygons, want_count, want_marks = every_plane(tri)
         np.testing.assert_array_equal(count, want_count)
         np.testing.assert_array_equal(np.asarray(polygons).view(np.uint8), np.asarray(want_polygons).view(np.uint8))
+        np.testing.assert_array_equal(marks, want_marks)
     assert (np.asarray(every_plane(inside)[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
     assert np.asarray(clip_mask(near, RES))[:100].all()
 
 
-def _clip_step_np(verts, count, d):
+def _clip_step_np(verts, marks, count, d, plane):
     """One Sutherland-Hodgman step, polygon by polygon and vertex by vertex, in numpy of the polygons'
     dtype: each vertex inside the plane (`d >= 0`), then the crossing of its edge to the next vertex
     where that edge crosses, interpolated from its inside end as `v_in + t (v_out - v_in)` with
-    `t = d_in / (d_in - d_out)` (0 where the difference is below the smallest normal)."""
-    out, n = np.zeros_like(verts), np.zeros(len(count), np.int32)
+    `t = d_in / (d_in - d_out)` (0 where the difference is below the smallest normal). A vertex keeps
+    its constraint bits; a crossing has those its edge's ends share, and the plane's, `8 << plane`."""
+    out, out_marks, n = np.zeros_like(verts), np.zeros_like(marks), np.zeros(len(count), np.int32)
     for f, c in enumerate(count):
         emitted = []
         for i in range(c):
             a, b, da, db = verts[f, i], verts[f, (i + 1) % c], d[f, i], d[f, (i + 1) % c]
             if da >= 0:
-                emitted.append(a)
+                emitted.append((a, marks[f, i]))
             if (da >= 0) != (db >= 0):
                 v_in, v_out, d_in, d_out = (a, b, da, db) if da >= 0 else (b, a, db, da)
                 den = d_in - d_out
                 t = d_in / den if abs(den) > np.finfo(verts.dtype).tiny else verts.dtype.type(0)
-                emitted.append(v_in + stable_mul_np(np.full_like(v_in, t), v_out - v_in))
-        out[f, : len(emitted)], n[f] = np.reshape(emitted, (-1, verts.shape[2])), len(emitted)
-    return out, n
+                shared = marks[f, i] & marks[f, (i + 1) % c]
+                emitted.append((v_in + stable_mul_np(np.full_like(v_in, t), v_out - v_in), shared | 8 << plane))
+        for j, (v, m) in enumerate(emitted):
+            out[f, j], out_marks[f, j] = v, m
+        n[f] = len(emitted)
+    return out, out_marks, n
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
@@ -147,15 +152,16 @@ def test_clip_step_is_sutherland_hodgman(request, dtype):
     verts = np.asarray(_about_the_planes(rng, dtype))
     # Subnormal coordinates (the ulps next to 0) as zeros of their sign: XLA:CPU flushes them.
     verts = np.where(np.abs(verts) < np.finfo(verts.dtype).tiny, np.copysign(0, verts), verts)
-    polygons, count = unclipped_polygons(jnp.asarray(verts[rng.integers(0, verts.shape[0], (1500, 3))]))
+    polygons, count, marks = unclipped_polygons(jnp.asarray(verts[rng.integers(0, verts.shape[0], (1500, 3))]))
     step = jax.jit(_clip_against)
     seen = set()
-    for plane in _clip_planes(RES):
+    for number, plane in enumerate(_clip_planes(RES)):
         d = _distance(polygons, plane)
-        want = _clip_step_np(*(np.asarray(a) for a in (polygons, count, d)))
-        polygons, count = step(polygons, count, d)
-        np.testing.assert_array_equal(count, want[1])
+        want = _clip_step_np(*(np.asarray(a) for a in (polygons, marks, count, d)), number)
+        polygons, marks, count = step(polygons, marks, count, d, number)
+        np.testing.assert_array_equal(count, want[2])
         np.testing.assert_array_equal(np.asarray(polygons).view(np.uint8), want[0].view(np.uint8))
+        np.testing.assert_array_equal(marks, want[1])
         seen |= set(np.asarray(count).tolist())
     assert {0, 3, 4, 5}.issubset(seen), seen
     # Random polygons of every count that can gain a vertex (up to 7: a clipped triangle has at most 8),
@@ -168,11 +174,12 @@ def test_clip_step_is_sutherland_hodgman(request, dtype):
     d = np.round(4 * (np.cos(angle) + rng.uniform(-1.2, 1.2, (n, 1)))) / 4
     d = np.where((d == 0) & (rng.random((n, 8)) < 0.5), -0.0, d)
     count, d = jnp.asarray(count, jnp.int32), jnp.asarray(d, dtype)
-    got = step(polygons, count, d)
-    want = _clip_step_np(*(np.asarray(a) for a in (polygons, count, d)))
-    assert int(want[1].max()) == 8
-    np.testing.assert_array_equal(got[1], want[1])
-    np.testing.assert_array_equal(np.asarray(got[0]).view(np.uint8), want[0].view(np.uint8))
+    marks = jnp.asarray(rng.integers(0, 256, (n, 8)), jnp.int32)
+    got = step(polygons, marks, count, d, 2)
+    want = _clip_step_np(*(np.asarray(a) for a in (polygons, marks, count, d)), 2)
+    assert int(want[2].max()) == 8
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a).view(np.uint8), b.view(np.uint8))
 
 
 def test_triangles_wholly_outside_a_plane_change_nothing():
@@ -242,7 +249,7 @@ def test_clipping_in_chunks_is_clipping_every_triangle(monkeypatch):
     pos, faces = tri.reshape(-1, 4), np.arange(120).reshape(40, 3)
     tri = jnp.asarray(tri)
     np.testing.assert_array_equal(np.flatnonzero(clip_mask(tri, RES)), np.sort(cut))
-    want_polygons, want_count = clip_polygons(tri, RES)
+    want_polygons, want_count, _ = clip_polygons(tri, RES)
     ct = jax.random.normal(jax.random.key(3), RES + (7,))
 
     def render(p):  # not `jr.rasterize`: its compiled program would be reused across chunk sizes

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import jaxraster as jr
+from jaxraster._clip import clip_mask
 
 RES = (20, 24)
 
@@ -61,6 +62,48 @@ def test_vjp_matches_jvp(x64):
     _, jt = jax.jvp(f, (pos,), (t,))
     _, pullback = jax.vjp(f, pos)
     np.testing.assert_allclose(jnp.vdot(v, jt), jnp.vdot(pullback(v)[0], t), rtol=1e-10)
+
+
+def _clipped_scene():
+    """A triangle across the near plane (its first vertex behind the camera), one across the guard
+    band (its second vertex at x / w = 3e4), and one inside, in front of both in places."""
+    pos = np.array(
+        [
+            [-0.6, -0.5, -1.4, 0.5], [0.7, -0.4, 0.3, 1.2], [0.1, 0.8, 0.1, 1.0],
+            [-0.8, 0.3, 0.4, 1.1], [3.3e4, 0.1, 0.2, 1.1], [-0.5, -0.9, 0.5, 1.3],
+            [-0.2, -0.6, -0.2, 0.9], [0.6, 0.2, -0.1, 1.0], [-0.4, 0.5, 0.0, 1.1],
+        ]
+    )
+    return jnp.asarray(pos), jnp.arange(9).reshape(3, 3)
+
+
+@pytest.mark.parametrize("sigma", [None, 0.5])
+def test_clipped_triangles_jvp_matches_central_differences(x64, sigma):
+    """Through clipping at the near plane and the guard band: the JVP of barycentrics (perspective and
+    screen-affine) and depth w.r.t. positions, and of soft coverage's logits and clamped fragments,
+    equals central differences in float64 (clip vertices slide along their planes)."""
+    pos, faces = _clipped_scene()
+    assert np.asarray(clip_mask(pos[faces], RES)).tolist() == [True, True, False]
+
+    def outputs(p):
+        layers = jr.rasterize_layers(p, faces, resolution=RES, layers=2, sigma=sigma)
+        f = layers.fragments
+        values = [f.bary, f.bary_screen, f.depth] + ([] if sigma is None else [layers.logit])
+        return f.triangle_id, jnp.concatenate([v.ravel() for v in values])
+
+    ids = np.asarray(outputs(pos)[0])
+    for t in range(3):
+        assert (ids[0] == t).sum() > 10  # every triangle shows in layer 0
+    dpos = jax.random.normal(jax.random.key(4), pos.shape, jnp.float64)
+    dpos = dpos.at[4, 0].multiply(3e4)  # the guard band vertex moves in proportion
+    _, tangent = jax.jvp(lambda p: outputs(p)[1], (pos,), (dpos,))
+    eps = 1e-6
+    for sign in (1, -1):
+        np.testing.assert_array_equal(outputs(pos + sign * eps * dpos)[0], ids)
+    fd = (outputs(pos + eps * dpos)[1] - outputs(pos - eps * dpos)[1]) / (2 * eps)
+    scale = np.abs(np.asarray(tangent)).max()
+    assert scale > 1e-2
+    np.testing.assert_allclose(tangent, fd, rtol=0, atol=1e-6 * scale)
 
 
 def test_float32_gradient_agrees_with_float64(x64):

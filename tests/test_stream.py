@@ -94,7 +94,7 @@ def test_clipped_fans_in_rank_order_over_many_blocks():
     pos = np.concatenate([wall, quad, quad * np.array([1, 1, 1.5, 1], np.float32)])
     halves = [[3, 4, 5], [3, 5, 6]]
     faces = np.array([[0, 1, 2], *halves, [0, 1, 2], [0, 1, 2], *(np.array(halves * 2) + 4)])
-    _, count = clip_polygons(jnp.asarray(pos[faces]), (192, 256))
+    _, count, _ = clip_polygons(jnp.asarray(pos[faces]), (192, 256))
     assert int(count[0]) == 4  # a fan of two sub-triangles
     ids = np.asarray(_assert_same(pos, faces, (192, 256)).triangle_id)
     assert (ids == 0).sum() > 5000 and (ids == 1).sum() > 5000 and np.isin(ids, [0, 1, 2]).all()
