@@ -15,7 +15,8 @@ vertex outside one plane): the rasterizer drops these without clipping them.
 Each polygon vertex also carries the two constraints it lies on (`constraints`), which fix it as a
 function of the triangle: bits 0-2 for the triangle's edges `b_m = 0`, bits 3-7 for the clip planes.
 A crossing of the edge from `a` to `b` with plane `k` lies on their common constraint and on `k`.
-`vertex_derivatives` differentiates the vertices through them, outside the clipper.
+`constrained_vertices` solves them for the vertices as functions of the triangle: the rasterizer
+differentiates that, not the clipper.
 """
 
 import functools
@@ -162,12 +163,12 @@ def fan_corners(polygons: Float[Array, "F 8 C"], k: Int[Array, ""]) -> Float[Arr
     return jnp.concatenate([polygons[:, :1], jax.lax.dynamic_slice_in_dim(polygons, k + 1, 2, axis=1)], axis=1)
 
 
-def vertex_derivatives(tri_clip: Float[Array, "F 3 4"], marks: Int[Array, "F K"], resolution) -> Float[Array, "F K 7"]:
+def constrained_vertices(tri_clip: Float[Array, "F 3 4"], marks: Int[Array, "F K"], resolution) -> Float[Array, "F K 7"]:
     """The polygon vertices as functions of the triangles, for their derivatives: position and
     barycentrics `b` of each vertex, from its two constraints and `sum(b) = 1`. A constraint is a row
     `r . b = 0`: `e_m` for edge `b_m = 0`, the plane's distances of the three corners for a plane; `b`
     is then `r1 x r2` normalized. Equal to the clipper's vertices in exact arithmetic (not bit for bit);
-    vertices without two constraints (unused) come out as zeros."""
+    vertices without two constraints (unused) come out as zeros. `resolution` sets the guard band."""
     planes = _clip_planes(resolution).astype(tri_clip.dtype)
     distances = jnp.einsum("fmc,pc->fmp", tri_clip, planes)  # (F, 3 corners, 5 planes)
     rows = jnp.concatenate([jnp.broadcast_to(jnp.eye(3, dtype=tri_clip.dtype), distances.shape[:1] + (3, 3)),

@@ -19,7 +19,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_faces, check_float_array, check_resolution, checked_jit, error_if, mesh_or_error
-from ._clip import MAX_SUB, clip_mask, clip_polygons, cull_mask, fan_corners, unclipped_polygons, vertex_derivatives
+from ._clip import (
+    MAX_SUB, clip_mask, clip_polygons, constrained_vertices, cull_mask, fan_corners, unclipped_polygons,
+)
 from ._coverage import SUBPIXEL, Edges, depth_plane, pixel_centres, plane_depth, setup_edges, snap
 from ._safe import safe_div, stable_mul
 from ._visibility import resolve_all_pairs, resolve_stream, triangle_and_slot
@@ -115,7 +117,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
     # The loop runs without derivatives: differentiated, its steps' residuals and its transpose took
     # as long to trace and lower as the rest of a gradient together. The polygons' derivatives come from
-    # their vertices' constraints after it (`vertex_derivatives`), and the depth's from `_fragments`.
+    # their vertices' constraints after it (`constrained_vertices`), and the depth's from `_fragments`.
     differentiable, tri_clip = tri_clip, jax.lax.stop_gradient(tri_clip)
     # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
     # as itself (fan slot 0; the other slots stay dead), step i >= 1 clips chunk i - 1 of the triangles
@@ -196,12 +198,17 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     step_shape = lambda a: jax.ShapeDtypeStruct((rows, *a.shape[1:]), a.dtype)
     shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(tri_clip[..., :3]), step_shape(outside))
     dead = jax.tree.map(lambda a: jnp.zeros((MAX_SUB * num, *a.shape[1:]), a.dtype), shapes)
-    # The polygons and their window (step 0 writes the triangles') are only read by `bary_screen` and
-    # soft coverage: where nobody reads them, XLA drops them from the loop.
+    # The polygons, their window (step 0 writes the triangles') and their vertices' constraints are
+    # only read by `bary_screen`, soft coverage and derivatives: where nobody reads them, XLA drops them
+    # from the loop.
     window = jnp.zeros((num, 8, 3), tri_clip.dtype)
     (live, edges, plane), polygons, window, marks = jax.lax.fori_loop(0, groups, group, (dead, polygons, window, marks))
-    derivatives = lambda t, marks: (v := vertex_derivatives(t, marks, resolution), _window(v[..., :4], resolution))
-    polygons, window = with_derivative_of(derivatives, (polygons, window), differentiable, marks)
+
+    def exact(tri_clip, marks):  # the polygons and their window as functions of the triangles
+        vertices = constrained_vertices(tri_clip, marks, resolution)
+        return vertices, _window(vertices[..., :4], resolution)
+
+    polygons, window = with_derivative_of(exact, (polygons, window), differentiable, marks)
     return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
 

@@ -4,8 +4,8 @@ XLA:CPU fuses cheap producers into every consumer loop: a value computed once pe
 recomputed once per pixel, and a value read by three scatters is computed three times.
 `jax.lax.optimization_barrier` does not survive its pipeline; a `cond`'s branches are compiled apart.
 
-Its derivatives cost too: `with_derivative_of` keeps a value from a computation that has none (a loop
-that would otherwise be differentiated step by step) and gives it another function's derivative.
+Differentiating costs too: `with_derivative_of` keeps a value from a computation without derivatives
+(a loop that JAX would otherwise differentiate step by step) and gives it another function's.
 
 It also allocates a compiled function's buffers afresh on every call, and glibc's `malloc` maps blocks
 above 32 MiB from the OS and unmaps them on free: every page of them faults again on the next call.

@@ -17,6 +17,7 @@ from jaxraster._clip import (
     clip_polygons,
     cull_mask,
     unclipped_polygons,
+    constrained_vertices,
 )
 
 from reference import stable_mul_np
@@ -114,6 +115,36 @@ def test_skipping_planes_that_nothing_crosses_is_clipping_against_them(request, 
         np.testing.assert_array_equal(marks, want_marks)
     assert (np.asarray(every_plane(inside)[1]) == 3).all() and not np.asarray(clip_mask(inside, RES)).any()
     assert np.asarray(clip_mask(near, RES))[:100].all()
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_constraints_give_the_clipped_vertices(request, dtype):
+    """Every used vertex of `clip_polygons`' polygons is the solution of its two constraints
+    (`constrained_vertices`), position and barycentrics, to rounding: on random triangles across the
+    near plane and the guard band, where most polygons gain vertices on one or two planes."""
+    if dtype == jnp.float64:
+        request.getfixturevalue("x64")
+    rng = np.random.default_rng(6)
+    tri = rng.normal(size=(3000, 3, 4)) * np.array([1, 1, 1, 0.5])
+    tri[..., 3] += 0.3  # w around 0.3: about half the vertices behind the near plane
+    tri[:1000, :, 0] *= np.where(rng.random((1000, 3)) < 0.5, 3e4, 1)  # some far past the guard band
+    tri = jnp.asarray(tri, dtype)
+    polygons, count, marks = clip_polygons(tri, RES)
+    used = np.arange(8)[None, :] < np.asarray(count)[:, None]
+    got = np.asarray(constrained_vertices(tri, marks, RES))
+    want = np.asarray(polygons)
+    bits = np.asarray(marks)[used]
+    two = np.array([bin(m).count("1") for m in bits])
+    assert (two == 2).all()  # every used vertex lies on exactly two constraints
+    assert (bits >= 8).mean() > 0.3 and ((bits & 0b11110000) > 0).any()  # crossings of both kinds
+    assert (np.asarray(count) > 4).any()
+    # Positions relative to their triangle's largest coordinate, barycentrics as they are: both ways
+    # round with the conditioning of the crossings (1e4 guard band coordinates against distances of 1).
+    scale = np.concatenate([np.broadcast_to(np.abs(np.asarray(tri)).max(axis=(1, 2))[:, None, None], (3000, 8, 4)),
+                            np.ones((3000, 8, 3))], axis=-1)
+    tol = 2e-2 if dtype == jnp.float32 else 1e-10
+    np.testing.assert_allclose((got / scale)[used], (want / scale)[used], rtol=0, atol=tol)
+    assert not got[~used].any()
 
 
 def _clip_step_np(verts, marks, count, d, plane):
