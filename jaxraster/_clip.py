@@ -48,8 +48,10 @@ def _distance(verts: Float[Array, "*S 7"], plane: Float[Array, "4"]) -> Float[Ar
     return ((products[..., 0] + products[..., 1]) + products[..., 2]) + products[..., 3]
 
 
-def _clip_against(verts: Float[Array, "F K 7"], marks: Int[Array, "F K"], count: Int[Array, " F"], d: Float[Array, "F K"],
-                  plane: Int[Array, ""]) -> tuple:
+def _clip_against(
+    verts: Float[Array, "F K 7"], marks: Int[Array, "F K"], count: Int[Array, " F"], d: Float[Array, "F K"],
+    plane: Int[Array, ""],
+) -> tuple:
     """One Sutherland-Hodgman step: clip each polygon `verts[f, :count[f]]`, its vertices'
     constraints `marks`, by clip plane number `plane`, `p . v >= 0`, given the vertices' distances `d`
     to it (`_distance`)."""
@@ -163,7 +165,9 @@ def fan_corners(polygons: Float[Array, "F 8 C"], k: Int[Array, ""]) -> Float[Arr
     return jnp.concatenate([polygons[:, :1], jax.lax.dynamic_slice_in_dim(polygons, k + 1, 2, axis=1)], axis=1)
 
 
-def constrained_vertices(tri_clip: Float[Array, "F 3 4"], marks: Int[Array, "F K"], resolution) -> Float[Array, "F K 7"]:
+def constrained_vertices(
+    tri_clip: Float[Array, "F 3 4"], marks: Int[Array, "F K"], resolution: tuple[int, int]
+) -> Float[Array, "F K 7"]:
     """The polygon vertices as functions of the triangles, for their derivatives: position and
     barycentrics `b` of each vertex, from its two constraints and `sum(b) = 1`. A constraint is a row
     `r . b = 0`: `e_m` for edge `b_m = 0`, the plane's distances of the three corners for a plane; `b`

@@ -115,8 +115,8 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         live = error_if(live, any_true(outside), message)
         return _SubTriangles(polygons.reshape(-1, 7), window.reshape(-1, 3), live, edges, plane)
 
-    # The loop runs without derivatives: differentiated, its steps' residuals and its transpose took
-    # as long to trace and lower as the rest of a gradient together. The polygons' derivatives come from
+    # The loop runs without derivatives: differentiated, its steps' residuals and their transpose took
+    # 0.7 s of a position gradient's 2 s of tracing at 20k faces. The polygons' derivatives come from
     # their vertices' constraints after it (`constrained_vertices`), and the depth's from `_fragments`.
     differentiable, tri_clip = tri_clip, jax.lax.stop_gradient(tri_clip)
     # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
@@ -181,8 +181,9 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             put = lambda a, at, new: a.at[at].set(new, mode="drop", unique_indices=True)  # distinct rows
             tables = jax.tree.map(lambda a, new: put(a, target, new), tables, table)
 
-            def put_polygons(polygons, window, marks):  # the clipped triangles' polygons and their window
-                return put(polygons, f, poly), put(window, f, _window(poly[..., :4], resolution)), put(marks, f, poly_marks)
+            def put_polygons(polygons, window, marks):  # the clipped triangles' polygons, window, constraints
+                window = put(window, f, _window(poly[..., :4], resolution))
+                return put(polygons, f, poly), window, put(marks, f, poly_marks)
 
             def put_window(polygons, window, marks):  # step 0: the triangles' window
                 return polygons, jax.lax.dynamic_update_slice_in_dim(window, win[:num], 0, 0), marks
