@@ -101,12 +101,12 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         facing = area_sign < 0 if cull_backfaces else area_sign != 0
         return valid & facing & on_screen, edges, depth_plane(win)
 
-    polygons, _, marks = unclipped_polygons(tri_clip)
     # Triangles wholly outside one clip plane (behind the camera, say) are dead without clipping.
     seen = ~cull_mask(tri_clip, resolution)
     outside = clip_mask(tri_clip, resolution) & seen  # the triangles that clipping cuts
     if not clip:  # one slot per triangle: no clipping, no dead slots, a third fewer kernels
         # Each stage in memory: fused, the window would be recomputed per column of the depth plane.
+        polygons = unclipped_polygons(tri_clip)[0]
         window = computed_once(lambda: _window(tri_clip, resolution), tri_clip)
         live, edges, plane = computed_once(lambda: fan_setup(tri_clip, window, seen), tri_clip)
         unused = jnp.zeros((num, 8 - 3, 3), window.dtype)  # window of the polygons' unused vertices
@@ -119,6 +119,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # 0.7 s of a position gradient's 2 s of tracing at 20k faces. The polygons' derivatives come from
     # their vertices' constraints after it (`constrained_vertices`), and the depth's from `_fragments`.
     differentiable, tri_clip = tri_clip, jax.lax.stop_gradient(tri_clip)
+    polygons, _, marks = unclipped_polygons(tri_clip)  # step 0's polygons: the triangles
     # One set-up for every row, in a loop of steps of `rows` rows each: step 0 sets up every triangle
     # as itself (fan slot 0; the other slots stay dead), step i >= 1 clips chunk i - 1 of the triangles
     # that need it, sorted to the front (clipping costs microseconds per triangle; a triangle that needs
