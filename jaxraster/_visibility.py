@@ -37,7 +37,7 @@ from ._coverage import (
     tile_threshold,
 )
 from ._checks import error_if
-from ._xla import any_true, computed_once
+from ._xla import any_true, computed_once, running_sum
 
 _CHUNK_ELEMENTS = 2**22  # pixels x sub-triangles per chunk of the reference resolver
 _BLOCK = (2**17, 2**20)  # candidate fragments per block of the stream resolver: 2 H W, clipped to this
@@ -197,6 +197,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     margin = 0 if reach2 is None else jnp.ceil(jnp.sqrt(reach2) * SUBPIXEL).astype(jnp.int32)
     block = min(max(2 * h * w, _BLOCK[0]), _BLOCK[1])
     tris = num // slots
+    most_tiles = -(-w // tile_w) * -(-h // tile_h)  # jobs of a member: its box is within the viewport
 
     # Without clipping, the rows past fan slot 0 are all dead, and only slot 0's rows are enumerated
     # (O(F), not O(S)): `n` slots per triangle.
@@ -214,9 +215,9 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         tiles = -(-cols // tile_w) * -(-box_rows // tile_h)
         member = members[s] & (tiles > 0)  # every member has a job
         count = jnp.where(member, tiles, 0)  # jobs per member
-        # One running sum for both the members' places and their jobs' ends (each sum is a chain of
-        # kernels), and the members moved to their places in one scatter.
-        place, end = jnp.cumsum(jnp.stack([member.astype(jnp.int32), count]), axis=1, dtype=jnp.int32)
+        # One running sum for both the members' places and their jobs' ends (each sum is kernels of
+        # its own), and the members moved to their places in one scatter.
+        place, end = running_sum(jnp.stack([member.astype(jnp.int32), count]), most_tiles)
         rows = jnp.broadcast_to(jnp.array([0, _NONE], jnp.int32), (tris, 2))  # past the last member: no end
         rows = rows.at[jnp.where(member, place - 1, tris)].set(jnp.stack([s, n_jobs + end], axis=1), mode="drop")
         # In bounds: before chunk c come at most c T members.
@@ -240,18 +241,21 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
     job_slots = lambda: jnp.arange(jobs, dtype=jnp.int32)
     steps = lambda: tuple(jnp.arange(n, dtype=jnp.int32)[None, :] for n in _JOB)  # rows, columns
 
-    def block_jobs(first):
-        """The jobs `first ..< first + jobs`, one value each: sub-triangle, first pixel column and row,
-        their ends, the edges' directions and thresholds at the first centre (`tile_threshold`; `(jobs,
-        3)`, the three edges in one array: an array is a kernel), and the depth plane."""
+    def block_jobs(first, open_at_first):
+        """The jobs `first ..< first + jobs` of the members from `open_at_first` on (the member of job
+        `first`), one value each: sub-triangle, first pixel column and row, their ends, the edges'
+        directions and thresholds at the first centre (`tile_threshold`; `(jobs, 3)`, the three edges in
+        one array: an array is a kernel), and the depth plane; and the member of job `first + jobs`."""
         # The member each job belongs to: mark where the members after the one open at `first` start
         # (a block of `jobs` jobs meets at most `jobs` of them; the end of one is the start of the
-        # next), take the running maximum, offset by the open one.
+        # next), count the starts up to each job, offset by the open one.
         slot = job_slots()
-        open_at_first = jnp.searchsorted(ends, first, side="right").astype(jnp.int32)
         opens = jax.lax.dynamic_slice(ends, (open_at_first,), (jobs,)) - first  # members open + 1 + slot, > 0
-        mark = jnp.zeros(jobs, jnp.int32).at[opens].set(slot + 1, mode="drop")
-        t = jnp.minimum(open_at_first + jax.lax.cummax(mark), num - 1)
+        starts = jnp.zeros(jobs, jnp.int32).at[opens].set(1, mode="drop")
+        t = jnp.minimum(open_at_first + running_sum(starts, 1), num - 1)
+        # The next block's open member: the last job's, or the one after it where that job is its last
+        # (every member has a job). Carried, not searched: a search is a loop of kernels of its own.
+        open_next = t[-1] + (ends[t[-1]] <= first + jobs)
         s = idx[t]
         q = first + slot - jnp.where(t > 0, ends[jnp.maximum(t - 1, 0)], 0)  # job number within its triangle
         # q <= 2^24 on every job in the frame (boxes are clipped to the viewport); padding jobs past
@@ -264,7 +268,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         px0, py0 = SUBPIXEL * col0 + SUBPIXEL // 2, SUBPIXEL * row0 + SUBPIXEL // 2
         dx, dy, owns = e.dx, e.dy, e.owns
         thresholds = tile_threshold(dx, dy, px0[:, None] - e.xa, py0[:, None] - e.ya, owns)
-        return s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]
+        return (s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]), open_next
 
     def job_terms(job):
         """Per job, its `(jobs, tile_h)` pixel rows and `(jobs, tile_w)` columns, whether they are in the
@@ -311,16 +315,17 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         return jnp.where(keep, key, none).reshape(-1, tile_w), starts, jnp.repeat(rank, tile_h)[:, None]
 
     def body(carry):
-        first, zbuf, idbuf = carry
+        first, open_at_first, zbuf, idbuf = carry
         # Two stages computed once into memory: fused into their consumers, the thresholds' exact
         # products would be recomputed per row and column of a job, and the candidates per scatter of
         # the merge. The job terms, the operands of the candidates' stage, are in memory too (per job
         # row and column): the integer ones recomputed per candidate inside it, the frame took 18% longer.
-        job = job_terms(computed_once(block_jobs, first, first))
-        z, starts, rank = computed_once(block_candidates, first, job)
-        return (first + jobs, *_merge(zbuf, idbuf, starts, z, rank))
+        job, open_next = computed_once(block_jobs, first, first, open_at_first)
+        z, starts, rank = computed_once(block_candidates, first, job_terms(job))
+        return (first + jobs, open_next, *_merge(zbuf, idbuf, starts, z, rank))
 
-    return *jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), *state))[1:], too_many
+    start = (jnp.int32(0), jnp.int32(0), *state)  # job 0 is member 0's
+    return *jax.lax.while_loop(lambda c: c[0] < total, body, start)[2:], too_many
 
 
 def _buffers(pixels: int, dtype, depth=1, rank=_NONE):

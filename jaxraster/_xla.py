@@ -16,7 +16,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, PyTree
+import numpy as np
+from jaxtyping import Array, Int, PyTree
 
 
 def computed_once(fn, key: Array, *args) -> PyTree[Array]:
@@ -56,6 +57,32 @@ def count_true(x: Array) -> Array:
     if x.size >= 2**24:
         return jnp.sum(x, dtype=jnp.int32)
     return jnp.sum(x.astype(jnp.float32)).astype(jnp.int32)
+
+
+def running_sum(x: Int[Array, "*B N"], bound: int) -> Int[Array, "*B N"]:
+    """`jnp.cumsum(x, axis=-1)` of int32 `x` with entries in `[0, bound]` (`bound` static), exact
+    while the sums fit in int32, by float32 matrix products. XLA:CPU computes `cumsum` as a tree of
+    window reductions: 12 kernels at 16k entries, and 1.2-3x slower than this (16k to 80k entries).
+
+    The entries in rows of `b <= 128` (zero-padded), `b bound < 2^24`, times an upper triangle of ones:
+    the sums within each row, exact. The rows' running totals: by a triangle of ones too where every
+    sum is below 2^24 (`N bound < 2^24`) and the rows are at most 256 (the triangle a constant of at
+    most 256 KB), else by `cumsum` over the `N / b` rows. O(128 N) work.
+    """
+    *batch, n = x.shape
+    b = max(1, min(128, int(np.ceil(np.sqrt(n))), (2**24 - 1) // max(bound, 1)))
+    rows = -(-n // b)
+    m = jnp.pad(x, [(0, 0)] * len(batch) + [(0, rows * b - n)]).reshape(*batch, rows, b).astype(jnp.float32)
+    exact = jax.lax.Precision.HIGHEST  # whatever the default matmul precision
+    within = jnp.matmul(m, np.triu(np.ones((b, b), np.float32)), precision=exact)
+    if n * bound < 2**24 and rows <= 256:
+        above = jnp.matmul(within[..., -1], np.triu(np.ones((rows, rows), np.float32), 1), precision=exact)
+        sums = (within + above[..., None]).astype(jnp.int32)
+    else:
+        within = within.astype(jnp.int32)
+        totals = within[..., -1]
+        sums = within + (jnp.cumsum(totals, axis=-1, dtype=jnp.int32) - totals)[..., None]
+    return sums.reshape(*batch, rows * b)[..., :n]
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
