@@ -9,7 +9,8 @@ import pytest
 import jaxraster as jr
 
 # A gradient at 512^2 whose buffers (35 MiB) are above glibc's largest mmap threshold (32 MiB): with
-# glibc's defaults they are mapped afresh, and fault page by page, on every call.
+# glibc's defaults they are mapped afresh, and fault page by page, on every call. `faults`: the median
+# over 8 calls after 3 (one call that grows the heap, as one did once in CI, is not the repeated case).
 _SCRIPT = """
 import json, resource, sys
 import jax, jax.numpy as jnp
@@ -20,12 +21,14 @@ faces = jnp.array([[0, 1, 2], [0, 2, 3]])
 loss = lambda c: jnp.sum(jr.interpolate(c, jr.rasterize(pos, faces, resolution=(512, 512)), faces) ** 2)
 grad = jax.jit(jax.grad(loss)).lower(jnp.ones((4, 8))).compile()
 pages = grad.memory_analysis().temp_size_in_bytes / resource.getpagesize()
-jax.block_until_ready(grad(jnp.ones((4, 8))))
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(4):
+for _ in range(3):
     jax.block_until_ready(grad(jnp.ones((4, 8))))
-faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 4
-print(json.dumps({"applied": applied, "pages": pages, "faults": faults}))
+faults = []
+for _ in range(8):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    jax.block_until_ready(grad(jnp.ones((4, 8))))
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(json.dumps({"applied": applied, "pages": pages, "faults": sorted(faults)[len(faults) // 2]}))
 """
 
 
