@@ -65,9 +65,10 @@ def running_sum(x: Int[Array, "*B N"], bound: int) -> Int[Array, "*B N"]:
     window reductions: 12 kernels at 16k entries, and 1.2-3x slower than this (16k to 80k entries).
 
     The entries in rows of `b <= 128` (zero-padded), `b bound < 2^24`, times an upper triangle of ones:
-    the sums within each row, exact. The rows' running totals: by a triangle of ones too where every
-    sum is below 2^24 (`N bound < 2^24`) and the rows are at most 256 (the triangle a constant of at
-    most 256 KB), else by `cumsum` over the `N / b` rows. O(128 N) work.
+    the sums within each row, exact. The rows' running totals: where the rows are at most 256 (the
+    triangle a constant of at most 256 KB), by a triangle of ones too, of the totals themselves where
+    every sum is below 2^24 (`N bound < 2^24`), else of their high and low 12 bits (each running sum
+    then below 2^20); beyond 256 rows, by `running_sum` of those, over the `N / b` rows. O(128 N) work.
     """
     *batch, n = x.shape
     b = max(1, min(128, int(np.ceil(np.sqrt(n))), (2**24 - 1) // max(bound, 1)))
@@ -75,13 +76,18 @@ def running_sum(x: Int[Array, "*B N"], bound: int) -> Int[Array, "*B N"]:
     m = jnp.pad(x, [(0, 0)] * len(batch) + [(0, rows * b - n)]).reshape(*batch, rows, b).astype(jnp.float32)
     exact = jax.lax.Precision.HIGHEST  # whatever the default matmul precision
     within = jnp.matmul(m, np.triu(np.ones((b, b), np.float32)), precision=exact)
-    if n * bound < 2**24 and rows <= 256:
-        above = jnp.matmul(within[..., -1], np.triu(np.ones((rows, rows), np.float32), 1), precision=exact)
-        sums = (within + above[..., None]).astype(jnp.int32)
+    totals = within[..., -1]
+    if rows <= 256 and n * bound < 2**24:
+        above = jnp.matmul(totals, np.triu(np.ones((rows, rows), np.float32), 1), precision=exact)
+        return (within + above[..., None]).astype(jnp.int32).reshape(*batch, rows * b)[..., :n]
+    within, totals = within.astype(jnp.int32), totals.astype(jnp.int32)
+    parts = jnp.stack([totals >> 12, totals & 4095])  # totals at most 2^24: 13 and 12 bits
+    if rows <= 256:
+        hi, lo = jnp.matmul(parts.astype(jnp.float32), np.triu(np.ones((rows, rows), np.float32), 1),
+                            precision=exact).astype(jnp.int32)
     else:
-        within = within.astype(jnp.int32)
-        totals = within[..., -1]
-        sums = within + (jnp.cumsum(totals, axis=-1, dtype=jnp.int32) - totals)[..., None]
+        hi, lo = running_sum(parts, 2**12) - parts
+    sums = within + (hi * 4096 + lo)[..., None]
     return sums.reshape(*batch, rows * b)[..., :n]
 
 

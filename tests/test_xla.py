@@ -63,16 +63,16 @@ def test_count_true_is_exact():
 def test_running_sum_is_cumsum(precision):
     """Bit for bit `np.cumsum` along the last axis: empty, square and non-square lengths up to the
     stream's largest block (2^15 jobs), 0/1 entries sparse and dense and all ones (the largest sums),
-    entries up to a bound that makes the rows' totals an integer `cumsum` (a 512^2 frame's most jobs
-    per triangle, 2^13, and 2^24: rows of one), more than 256 rows (an integer `cumsum` too), sums up
-    to 2^31 - 1, and a batch of two rows, also where the default matmul precision is bfloat16 (the
-    products' precision is pinned)."""
+    entries up to a bound that splits the rows' totals into 12-bit halves (a 512^2 frame's most jobs
+    per triangle, 2^13, and 2^24: rows of one), more than 256 rows (the totals' own running sum, of
+    small sums and of sums past 2^24), sums up to 2^31 - 1, and a batch of two rows, also where the
+    default matmul precision is bfloat16 (the products' precision is pinned)."""
     rng = np.random.default_rng(4)
     cases = [(np.zeros(0, np.int32), 1), (np.ones(1, np.int32), 1), (np.ones(17, np.int32), 1),
              (np.ones(2**15, np.int32), 1)]
     cases += [((rng.random(n) < p).astype(np.int32), 1) for n in (2, 4096, 22_500, 2**15) for p in (1e-3, 0.5, 0.999)]
     cases += [(rng.integers(0, bound + 1, n).astype(np.int32), bound)
-              for n, bound in ((20_480, 2**13), (100, 2**24), (40_000, 1))]
+              for n, bound in ((20_480, 2**13), (100, 2**24), (40_000, 1), (200_000, 2**13))]
     cases += [(np.full(2**15 - 1, 2**16, np.int32), 2**16),  # sums past 2^24, up to 2^31 - 2^16
               (np.r_[np.full(128, 2**24 - 1), 127].astype(np.int32), 2**24 - 1),  # the total 2^31 - 1
               (np.stack([(rng.random(5000) < 0.5), rng.integers(0, 2**13, 5000)]).astype(np.int32), 2**13)]
