@@ -79,17 +79,18 @@ def running_sum(x: Int[Array, "*B N"], bound: int) -> Int[Array, "*B N"]:
     exact = jax.lax.Precision.HIGHEST  # whatever the default matmul precision
     within = jnp.matmul(m, np.triu(np.ones((b, b), np.float32)), precision=exact)
     totals = within[..., -1]
+    before = lambda t: jnp.matmul(t, np.triu(np.ones((rows, rows), np.float32), 1), precision=exact)
     if rows <= 256 and n * bound < 2**24:
-        above = jnp.matmul(totals, np.triu(np.ones((rows, rows), np.float32), 1), precision=exact)
-        return (within + above[..., None]).astype(jnp.int32).reshape(*batch, rows * b)[..., :n]
-    within, totals = within.astype(jnp.int32), totals.astype(jnp.int32)
-    parts = jnp.stack([totals >> 12, totals & 4095])  # totals at most 2^24: 13 and 12 bits
-    if rows <= 256:
-        hi, lo = jnp.matmul(parts.astype(jnp.float32), np.triu(np.ones((rows, rows), np.float32), 1),
-                            precision=exact).astype(jnp.int32)
+        above = before(totals).astype(jnp.int32)
     else:
-        hi, lo = running_sum(parts, 2**12) - parts
-    sums = within + (hi * 4096 + lo)[..., None]
+        totals = totals.astype(jnp.int32)
+        parts = jnp.stack([totals >> 12, totals & 4095])  # totals at most 2^24: 13 and 12 bits
+        if rows <= 256:
+            hi, lo = before(parts.astype(jnp.float32)).astype(jnp.int32)
+        else:
+            hi, lo = running_sum(parts, 2**12) - parts
+        above = hi * 4096 + lo
+    sums = within.astype(jnp.int32) + above[..., None]
     return sums.reshape(*batch, rows * b)[..., :n]
 
 
