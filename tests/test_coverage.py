@@ -1,5 +1,6 @@
 """Coverage against the scanline reference, pixel for pixel, and watertightness."""
 
+import functools
 import itertools
 
 import jax
@@ -14,11 +15,24 @@ from reference import scanline_masks, scanline_triangle, snap_np
 RES = (48, 64)
 
 
-def _single_triangle_masks(tri_clip, resolution, **kw):
-    """Coverage of each triangle rendered alone (no depth interaction), via vmap: (F, H, W) bool."""
+@functools.partial(jax.jit, static_argnames=("resolution", "cull_backfaces"))
+def _batch_ids(tri_clip, resolution, cull_backfaces):
+    """`(B, H, W)` ids of each of `B` triangles rendered alone, via vmap."""
     faces = jnp.array([[0, 1, 2]], jnp.int32)
-    frags = jax.vmap(lambda t: jr.rasterize(t, faces, resolution=resolution, **kw))(tri_clip)
-    return np.asarray(frags.triangle_id) == 0
+    return jax.vmap(lambda t: jr.rasterize(t, faces, resolution=resolution, cull_backfaces=cull_backfaces))(
+        tri_clip).triangle_id
+
+
+def _single_triangle_masks(tri_clip, resolution, cull_backfaces=False):
+    """Coverage of each triangle rendered alone (no depth interaction): (F, H, W) bool. In batches of
+    one size (the last padded with copies of the first triangle): the tests at a resolution share one
+    compiled program (about 5 s each on 2 cores)."""
+    tri = np.asarray(tri_clip, np.float32)
+    n, batch = len(tri), min(256, max(1, 2**20 // (resolution[0] * resolution[1])))
+    padded = np.concatenate([tri, np.broadcast_to(tri[:1], (-n % batch, 3, 4))])
+    ids = [np.asarray(_batch_ids(jnp.asarray(padded[i : i + batch]), resolution, cull_backfaces))
+           for i in range(0, n, batch)]
+    return np.concatenate(ids)[:n] == 0
 
 
 def _from_window(xw, yw, resolution, w=None):
@@ -30,9 +44,9 @@ def _from_window(xw, yw, resolution, w=None):
     return np.stack([x * ww, y * ww, np.zeros_like(x), ww], -1).astype(np.float32)
 
 
-def _check_against_scanline(tri, resolution=RES, **kw):
+def _check_against_scanline(tri, resolution=RES):
     """Every triangle of `tri` (N, 3, 4) alone: identical coverage to the scanline fill."""
-    got = _single_triangle_masks(jnp.asarray(tri), resolution, **kw)
+    got = _single_triangle_masks(tri, resolution)
     for i, t in enumerate(tri):
         want = scanline_masks(t, np.array([[0, 1, 2]]), resolution)[0]
         if not np.array_equal(got[i], want):
