@@ -64,7 +64,7 @@ def running_sum(x: Int[Array, "*B N"], bound: int) -> Int[Array, "*B N"]:
     while the sums fit in int32, by float32 matrix products. XLA:CPU computes `cumsum` as a tree of
     window reductions: 12 kernels at 16k entries, and 1.2-3x slower than this (16k to 80k entries).
 
-    The entries in rows of `b <= 128` (zero-padded), `b bound <= 2^24`, times an upper triangle of ones:
+    The entries in rows of `b <= 128` (zero-padded), `b bound < 2^24`, times an upper triangle of ones:
     the sums within each row, exact. The rows' running totals: where the rows are at most 256 (the
     triangle a constant of at most 256 KB), by a triangle of ones too, of the totals themselves where
     every sum is below 2^24 (`N bound < 2^24`), else of their high and low 12 bits (each running sum
