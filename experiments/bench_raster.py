@@ -4,7 +4,8 @@ Scenes: an icosphere (subdivisions 2-6, 320 to 81,920 faces) filling about half 
 perspective camera, a full-screen triangle pair, and (`uv100k`) a UV sphere of 101,120 faces, the
 memory check (1024^2 with 100k faces under 2 GiB), at 256^2, 512^2 and 1024^2; a kind ending in
 `floor` (`ico5floor`) adds a floor that runs behind the camera, two triangles that need clipping; one
-ending in `behind` (`ico5behind`) adds a copy of the scene behind the camera, dropped unclipped.
+ending in `behind` (`ico5behind`) adds a copy of the scene behind the camera, dropped unclipped; one
+ending in `+k` (`ico6+1`) adds k small triangles in front of the sphere (face counts off a multiple of 8).
 Per configuration: compile time, forward median (>= 10 runs), VJP median (L2 image loss w.r.t.
 vertex colours and the light position), peak resident memory. Each configuration runs in processes of
 its own: with `jaxraster.reuse_freed_memory()` (the numbers compared with the peers), with glibc's
@@ -55,6 +56,13 @@ def scene(kind: str):
         pos, faces, colors, vp = scene(kind[: -len("behind")])
         behind = pos + np.array([0, 0, 6.4], np.float32)  # the sphere's centre at camera z = +3.2
         return np.concatenate([pos, behind]), np.concatenate([faces, faces + len(pos)]), np.concatenate([colors] * 2), vp
+    if "+" in kind:  # the scene and k more small triangles, at the bottom of the image
+        kind, k = kind.split("+")
+        pos, faces, colors, vp = scene(kind)
+        extra = np.array([[-1, -0.9, 1.5], [1, -0.9, 1.5], [-1, -0.7, 1.5]], np.float32)
+        colors = np.concatenate([colors, np.full((3, 3), 0.6, np.float32)])
+        more = np.broadcast_to(np.arange(len(pos), len(pos) + 3, dtype=np.int32), (int(k), 3))
+        return np.concatenate([pos, extra]), np.concatenate([faces, more]), colors, vp
     if kind == "quad":
         pos = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
         faces = np.array([[0, 1, 2], [0, 2, 3]], np.int32)

@@ -29,6 +29,9 @@ from ._xla import any_true, computed_once, count_true, with_derivative_of
 
 _CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
 _GROUP = 16  # steps per group of the set-up loop: a group with nothing to clip is skipped at once
+# The triangles are padded to a multiple of this: XLA:CPU ran the set-up's per-triangle loops several
+# times slower on an odd count (the orientation's: 1.8 ms at 81,921 triangles, 0.2 ms at 81,920).
+_ROWS = 8
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -338,9 +341,10 @@ def _setup(pos_clip, faces, resolution, cull_backfaces, clip) -> tuple[Float[Arr
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
     pos_clip, faces = mesh_or_error(pos_clip, faces)
-    tri_clip = pos_clip[faces]
-    if faces.shape[0] == 0:
-        tri_clip = jnp.zeros((1, 3, 4), pos_clip.dtype)  # one degenerate triangle: covers nothing
+    # Padded to a multiple of `_ROWS` triangles (at least one) with degenerate ones, all corners 0: no
+    # area, never live, so no id refers to them.
+    rows = max(1, -(-faces.shape[0] // _ROWS)) * _ROWS
+    tri_clip = jnp.pad(pos_clip[faces], [(0, rows - faces.shape[0]), (0, 0), (0, 0)])
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces, clip)
     return tri_clip, sub
 

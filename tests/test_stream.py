@@ -50,6 +50,22 @@ def test_random_soups(size):
     _assert_same(pos, faces, (45, 61))
 
 
+def test_a_face_count_off_a_multiple_of_8_renders_as_padded_by_hand():
+    """`rasterize` pads the triangles to a multiple of 8 with degenerate ones: 13 random triangles (some
+    clipped) render as the same 13 followed by 3 wholly behind the camera (16, no padding), bit for bit,
+    and no pixel shows an id past the 13."""
+    pos, faces = _random_soup(5, 13, 1.0, 0.6)
+    behind = np.tile(np.array([[0.0, 0.0, -2.0, -1.0]], np.float32), (9, 1))  # z + w < 0: culled
+    by_hand = np.concatenate([pos, behind]), np.concatenate([faces, len(pos) + np.arange(9).reshape(3, 3)])
+    assert clip_mask(jnp.asarray(pos[faces]), (40, 40)).any()
+    frags = jr.rasterize(pos, faces, resolution=(40, 40))
+    padded = jr.rasterize(*by_hand, resolution=(40, 40))
+    ids = np.asarray(frags.triangle_id)
+    assert (ids >= 0).any() and ids.max() < 13
+    for name in ("triangle_id", "depth", "bary", "bary_screen"):
+        np.testing.assert_array_equal(getattr(frags, name), getattr(padded, name))
+
+
 @pytest.mark.parametrize("resolution", [(1, 1), (3, 5), (2, 9), (9, 2), (6, 17)])
 def test_tiny_and_odd_resolutions(resolution):
     """Rows shorter than a job's row window, and widths that no job divides: the windows of the last
