@@ -6,7 +6,8 @@ forward pass in a subprocess of its own, and this process then compiles the lowe
 `--rounds` times, and runs them in turn, 10 frames at a time: both see the same spell of the machine.
 
 - Compile: the program as `rasterize` builds it (with its host-callback checks). XLA's wall and CPU
-  seconds, median and minimum.
+  seconds, median and minimum, and the median over rounds of each round's CPU seconds over the first
+  tree's in the same round (the steadiest measure here).
 - Frames: the program lowered with `set_input_checks("nan")` (the same checks without host callbacks,
   which a program compiled from its text cannot call; no check fires on the benchmark's scene). Median
   and 25th percentile, and whether every tree gives the first tree's output, bit for bit.
@@ -158,16 +159,21 @@ def main():
                 exe.execute(inputs)[0].block_until_ready()
                 times[tree].append(time.perf_counter() - t0)
 
+    # Each round's compile against the first tree's in the same round: steadier than the medians on a
+    # VM whose speed drifts between rounds.
+    first_tree = next(iter(trees))
+    ratios = {tree: [b[1] / a[1] for a, b in zip(compiles[first_tree], compiles[tree])] for tree in trees}
     clip = ("" if args.no_clip else " clip=True") + (f" VJP ({args.vjp})" if args.vjp else " forward")
     print(f"{args.kind} {args.size}^2{clip}, {args.rounds} rounds, {len(trees)} programs in turn\n")
-    print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | frame ms (median, p25) | same frame |")
-    print("|---|---|---|---|---|---|---|")
+    print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | XLA CPU / first tree's, same round "
+          "(median) | frame ms (median, p25) | same frame |")
+    print("|---|---|---|---|---|---|---|---|")
     first = frames[next(iter(trees))]
     for tree, (t, c) in ((tree, zip(*compiles[tree])) for tree in trees):
         t, c, ms = list(t), list(c), 1e3 * np.asarray(times[tree])
         print(
             f"| {tree} | {trees[tree]['trace_s']:.2f} | {trees[tree]['lower_s']:.2f} | {statistics.median(t):.2f}, "
-            f"{min(t):.2f} | {statistics.median(c):.2f} | {np.median(ms):.2f}, {np.percentile(ms, 25):.2f} | "
+            f"{min(t):.2f} | {statistics.median(c):.2f} | {statistics.median(ratios[tree]):.3f} | {np.median(ms):.2f}, {np.percentile(ms, 25):.2f} | "
             f"{np.array_equal(frames[tree], first)} |"
         )
 

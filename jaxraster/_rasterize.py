@@ -91,7 +91,10 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     def fan_setup(corners, win, valid):  # (R, 3, 4) clip-space corners, (R, 3, 3) their window: R rows
         ndc_x = safe_div(corners[..., 0], corners[..., 3])
         ndc_y = safe_div(corners[..., 1], corners[..., 3])
-        x, y = snap(jax.lax.stop_gradient(ndc_x), jax.lax.stop_gradient(ndc_y), resolution)
+        # In memory: fused, each of the edge table's six corners and the live flag snapped again, in one
+        # kernel whose code XLA:CPU took 0.2-0.3 s of CPU to compile (README, "Compile time follows ...").
+        stopped = jax.lax.stop_gradient((ndc_x, ndc_y))
+        x, y = computed_once(lambda: snap(*stopped, resolution), corners)
         edges, area_sign = setup_edges(x, y)
         # Each corner compared: a reduction over the 3 corners would be a slow kernel of its own.
         on_screen = (
