@@ -168,13 +168,12 @@ def main():
     print("| tree | trace s | lower s | XLA s (median, min) | XLA CPU s (median) | XLA CPU / first tree's, same round "
           "(median) | frame ms (median, p25) | same frame |")
     print("|---|---|---|---|---|---|---|---|")
-    first = frames[next(iter(trees))]
     for tree, (t, c) in ((tree, zip(*compiles[tree])) for tree in trees):
         t, c, ms = list(t), list(c), 1e3 * np.asarray(times[tree])
         print(
             f"| {tree} | {trees[tree]['trace_s']:.2f} | {trees[tree]['lower_s']:.2f} | {statistics.median(t):.2f}, "
-            f"{min(t):.2f} | {statistics.median(c):.2f} | {statistics.median(ratios[tree]):.3f} | {np.median(ms):.2f}, {np.percentile(ms, 25):.2f} | "
-            f"{np.array_equal(frames[tree], first)} |"
+            f"{min(t):.2f} | {statistics.median(c):.2f} | {statistics.median(ratios[tree]):.3f} | "
+            f"{np.median(ms):.2f}, {np.percentile(ms, 25):.2f} | {np.array_equal(frames[tree], frames[first_tree])} |"
         )
 
 

@@ -31,7 +31,8 @@ _CLIP_CHUNK = 512  # triangles per clipping step (`_sub_triangles`)
 _GROUP = 16  # steps per group of the set-up loop: a group with nothing to clip is skipped at once
 # The triangles are padded to a multiple of this: XLA:CPU ran the set-up's per-triangle loops several
 # times slower on an odd count (the orientation's: 1.8 ms at 81,921 triangles, 0.2 ms at 81,920).
-_ROWS = 8
+_FACE_MULTIPLE = 8
+
 
 class Fragments(eqx.Module):
     """Per-pixel output of `rasterize`, for an image of `(H, W)` pixels, row 0 at the top.
@@ -89,12 +90,13 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     num = tri_clip.shape[0]
 
     def fan_setup(corners, win, valid):  # (R, 3, 4) clip-space corners, (R, 3, 3) their window: R rows
-        ndc_x = safe_div(corners[..., 0], corners[..., 3])
-        ndc_y = safe_div(corners[..., 1], corners[..., 3])
+        def snapped():
+            ndc = [safe_div(corners[..., i], corners[..., 3]) for i in (0, 1)]
+            return snap(*jax.lax.stop_gradient(ndc), resolution)
+
         # In memory: fused, each of the edge table's six corners and the live flag snapped again, in one
         # kernel whose code XLA:CPU took 0.2-0.3 s of CPU to compile (README, "Compile time follows ...").
-        stopped = jax.lax.stop_gradient((ndc_x, ndc_y))
-        x, y = computed_once(lambda: snap(*stopped, resolution), corners)
+        x, y = computed_once(snapped, corners)
         edges, area_sign = setup_edges(x, y)
         # Each corner compared: a reduction over the 3 corners would be a slow kernel of its own.
         on_screen = (
@@ -344,10 +346,10 @@ def _setup(pos_clip, faces, resolution, cull_backfaces, clip) -> tuple[Float[Arr
     pos_clip = check_float_array(pos_clip, "pos_clip", (None, 4))
     faces = check_faces(faces)
     pos_clip, faces = mesh_or_error(pos_clip, faces)
-    # Padded to a multiple of `_ROWS` triangles (at least one) with degenerate ones, all corners 0: no
-    # area, never live, so no id refers to them.
-    rows = max(1, -(-faces.shape[0] // _ROWS)) * _ROWS
-    tri_clip = jnp.pad(pos_clip[faces], [(0, rows - faces.shape[0]), (0, 0), (0, 0)])
+    # Padded to a multiple of `_FACE_MULTIPLE` triangles (at least one) with degenerate ones, all
+    # corners 0: no area, never live, so no id refers to them.
+    padded = max(1, -(-faces.shape[0] // _FACE_MULTIPLE)) * _FACE_MULTIPLE
+    tri_clip = jnp.pad(pos_clip[faces], [(0, padded - faces.shape[0]), (0, 0), (0, 0)])
     sub = _sub_triangles(tri_clip, resolution, cull_backfaces, clip)
     return tri_clip, sub
 
