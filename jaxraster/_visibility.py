@@ -21,6 +21,7 @@ of triangle `s % T`, `T = S / slots`), and the rank orders them by triangle, the
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._coverage import (
@@ -271,29 +272,41 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
         return (s, col0, row0, col_end, r0 + rows, dx, dy, thresholds, planes[s]), open_next
 
     def job_terms(job):
-        """Per job, its `(jobs, tile_h)` pixel rows and `(jobs, tile_w)` columns, whether they are in the
-        box, and the separable terms of the edge tests, `(jobs, 3, tile_h)` and `(jobs, 3, tile_w)` for
-        the three edges (`inside(i, j) = rows_k[i] > cols_k[j]`, from `dx i - dy j > T`; `T` on the
-        shorter side, in int32 range) and of the depth plane."""
+        """Per job, its sub-triangle, the flat starts of its `tile_h` row windows (`_merge`; past the end
+        where a row is outside the box), the separable terms of the edge tests, `(jobs, 3, tile_h)` and
+        `(jobs, 3, tile_w)` for the three edges (`inside(i, j) = rows_k[i] > cols_k[j]`, from
+        `dx i - dy j > T`; `T` on the shorter side, in int32 range), and those of the depth plane. Outside
+        the box, edge 0's terms are int32's extremes, which no in-box term reaches (`tile_threshold`):
+        the box test is edge 0's, with no arrays of its own (each array in memory is a kernel). With
+        `reach2`, also the `(jobs, tile_h)` pixel rows and `(jobs, tile_w)` columns and whether they are
+        in the box."""
         s, col0, row0, col_end, row_end, dx, dy, thresholds, plane = job
         step_r, step_c = steps()
         col, row = col0[:, None] + step_c, row0[:, None] + step_r
+        ok_row, ok_col = row < row_end[:, None], col < col_end[:, None]
+        edge0 = np.array([True, False, False])[None, :, None]  # a constant: an array would be a kernel
         rows_k = dx[..., None] * step_r[:, None] - thresholds[..., None]
-        cols_k = dy[..., None] * step_c[:, None]
+        rows_k = jnp.where(edge0 & ~ok_row[:, None, :], jnp.iinfo(jnp.int32).min, rows_k)
+        cols_k = jnp.where(edge0 & ~ok_col[:, None, :], jnp.iinfo(jnp.int32).max, dy[..., None] * step_c[:, None])
+        # Row windows: job row i starts at flat pixel (row0 + i) W + col0. Its pixels past the box's (or
+        # the image's) last column hold `inf`.
+        starts = jnp.where(ok_row, row * w + col0[:, None], h * w + tile_w)
         dz_col = plane_step(plane[:, 1, None], plane[:, 3, None], col.astype(plane.dtype) + 0.5)
         dz_row = plane_step(plane[:, 2, None], plane[:, 4, None], row.astype(plane.dtype) + 0.5)
-        return s, row, col, row < row_end[:, None], col < col_end[:, None], rows_k, cols_k, plane, dz_col, dz_row
+        extras = () if reach2 is None else (row, col, ok_row, ok_col)
+        return s, starts, rows_k, cols_k, plane, dz_col, dz_row, *extras
 
     def block_candidates(job):
         """The block's candidates as row windows (`_merge`): depths `(jobs tile_h, tile_w)`, `inf` where
         none (outside, not nearer than the cleared buffer, or not behind the floor); flat starts and
         ranks `(jobs tile_h, 1)`."""
-        s, row, col, ok_row, ok_col, rows_k, cols_k, plane, dz_col, dz_row = job
-        inside = ok_row[:, :, None] & ok_col[:, None, :]
-        for k in range(3):
+        s, starts, rows_k, cols_k, plane, dz_col, dz_row, *extras = job
+        inside = rows_k[:, 0, :, None] > cols_k[:, 0, None, :]
+        for k in (1, 2):
             inside &= rows_k[:, k, :, None] > cols_k[:, k, None, :]
         z = plane_sum(plane[:, 0, None, None], dz_col[:, None, :], dz_row[:, :, None])
         if reach2 is not None:  # outside: the depth of the nearest point of the triangle
+            row, col, ok_row, ok_col = extras
             corner = lambda a, k: a[s, k, None, None].astype(plane.dtype) / SUBPIXEL  # (jobs, 1, 1), pixels
             d2, qx, qy = nearest_edge_point(
                 [corner(edges.xa, k) for k in range(3)], [corner(edges.ya, k) for k in range(3)],
@@ -302,9 +315,7 @@ def _merge_tiles(state, members, edges: Edges, planes, resolution, slots, floor=
             near = ok_row[:, :, None] & ok_col[:, None, :] & ~inside & (d2 <= reach2)
             z = jnp.where(near, plane_depth(plane[:, None, None, :], qx, qy), z)
             inside |= near
-        # Row windows: job row i starts at flat pixel (row0 + i) W + col0; past the end where the row is
-        # outside the box. Its pixels past the box's (or the image's) last column hold `inf`.
-        starts = jnp.where(ok_row, row * w + col[:, :1], h * w + tile_w).reshape(-1, 1)
+        starts = starts.reshape(-1, 1)
         rank = _rank(s, num // slots, slots)
         keep = inside & (z < 1)  # strictly nearer than the cleared buffer
         key = depth_key(z)

@@ -211,7 +211,8 @@ def test_exact_at_large_resolution(resolution):
 def test_tile_threshold_matches_exact_edge_function():
     """The stream resolver's one-comparison edge test equals the exact integer edge function (Python
     ints) at every centre of a job, for coordinates across the whole guard band and for ties; its
-    int32 terms do not overflow."""
+    int32 terms do not overflow, and stay strictly between int32's extremes, which mark the centres
+    outside a job's box (edge 0's test then fails whatever the other term)."""
     from jaxraster._coverage import _UNIT_BOUND, tile_threshold
     from jaxraster._visibility import _JOB
 
@@ -238,6 +239,6 @@ def test_tile_threshold_matches_exact_edge_function():
             exact = [int(a) * (int(c) + 256 * i) - int(b) * (int(d) + 256 * j) for a, b, c, d in zip(dx, dy, oy, ox)]
             exact = np.array([e > 0 or (e == 0 and o) for e, o in zip(exact, owns)])
             row_term, col_term = dx * i - t, dy * j  # the stream's terms: `rows_k > cols_k`
-            assert np.all(np.abs(row_term) < 2**31) and np.all(np.abs(col_term) < 2**31)
+            assert np.all(np.abs(row_term) < 2**31 - 1) and np.all(np.abs(col_term) < 2**31 - 1)
             np.testing.assert_array_equal(row_term > col_term, exact, err_msg=f"centre ({i}, {j})")
     assert tie.sum() > 1000
