@@ -319,7 +319,7 @@ def main():
                   f"fwd {row['forward_ms']:8.2f} ms  vjp {row['vjp_ms']:8.2f} ms  peak {row['peak_rss_mib']:.0f} MiB  "
                   f"(default malloc: fwd {default['forward_ms']:.2f} vjp {default['vjp_ms']:.2f})  "
                   f"llvmpipe {_ms(row['llvmpipe'])}  jaxrenderer {_ms(row['jaxrenderer'])}", flush=True)
-    machine = {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()}
+    machine = {"platform": platform.platform(), "processor": cpu_model(), "cpus": os.cpu_count()}
     (args.out / "results.json").write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
     (args.out / "results.md").write_text(markdown(rows, machine))
     print(markdown(rows, machine))
@@ -338,6 +338,18 @@ def _ratio(peer, row):
     if "forward_ms" not in peer:
         return peer["status"]
     return f"{peer['forward_ms']:.2f} ({peer['forward_ms'] / row['forward_ms']:.2g}x)"
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux's `/proc/cpuinfo`), else `platform.processor()`: the VM's host
+    changes, and with it every timing."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def markdown(rows, machine) -> str:
@@ -359,7 +371,8 @@ def markdown(rows, machine) -> str:
                      f"| {share(jr)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
-    note = (f"\nMachine: {machine['platform']}, {machine['cpus']} CPUs. jaxraster and jaxrenderer with "
+    note = (f"\nMachine: {machine['platform']}, {machine['processor']}, {machine['cpus']} CPUs. jaxraster and "
+            "jaxrenderer with "
             "`reuse_freed_memory` (its malloc settings), except the default-malloc column. `clip=False`: "
             "`rasterize` without its clipping branch, in a fresh process (*same frame*: the forward image equals "
             "the default's, bit for bit). Ratio = peer time / "
