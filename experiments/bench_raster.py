@@ -371,7 +371,7 @@ def markdown(rows, machine) -> str:
                      f"| {share(jr)} |")
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
-    note = (f"\nMachine: {machine['platform']}, {machine['processor']}, {machine['cpus']} CPUs. jaxraster and "
+    note = (f"\n\nMachine: {machine['platform']}, {machine['processor']}, {machine['cpus']} CPUs. jaxraster and "
             "jaxrenderer with "
             "`reuse_freed_memory` (its malloc settings), except the default-malloc column. `clip=False`: "
             "`rasterize` without its clipping branch, in a fresh process (*same frame*: the forward image equals "
