@@ -372,13 +372,11 @@ def markdown(rows, machine) -> str:
     why = sorted({f"{p['status']}: {p['why']}" for r in rows if (p := r.get("jaxrenderer")) and "why" in p
                   and p["status"] != "error"})
     note = (f"\n\nMachine: {machine['platform']}, {machine['processor']}, {machine['cpus']} CPUs. jaxraster and "
-            "jaxrenderer with "
-            "`reuse_freed_memory` (its malloc settings), except the default-malloc column. `clip=False`: "
-            "`rasterize` without its clipping branch, in a fresh process (*same frame*: the forward image equals "
-            "the default's, bit for bit). Ratio = peer time / "
-            "jaxraster time (above 1: jaxraster is faster). llvmpipe renders jaxraster's frame (diffuse shading "
-            "per fragment); *agrees*: the share of pixels whose 8-bit colour is within 1 of jaxraster's in every "
-            "channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
+            "jaxrenderer with `reuse_freed_memory` (its malloc settings), except the default-malloc column. "
+            "`clip=False`: `rasterize` without its clipping branch, in a fresh process (*same frame*: the forward "
+            "image equals the default's, bit for bit). Ratio = peer time / jaxraster time (above 1: jaxraster is "
+            "faster). llvmpipe renders jaxraster's frame (diffuse shading per fragment); *agrees*: the share of "
+            "pixels whose 8-bit colour is within 1 of jaxraster's in every channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
             "jaxrenderer renders jaxraster's frame too (a shader of `peers/jaxrenderer_peer.py`); jaxrenderer "
             + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note
