@@ -205,9 +205,10 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
         steps = lambda state: jax.lax.fori_loop(0, _GROUP, lambda j, state: step(g * _GROUP + j, state), state)
         return jax.lax.cond(active(g * _GROUP), steps, lambda a: a, state)
 
-    step_shape = lambda a: jax.ShapeDtypeStruct((rows, *a.shape[1:]), a.dtype)
-    shapes = jax.eval_shape(fan_setup, step_shape(tri_clip), step_shape(tri_clip[..., :3]), step_shape(outside))
-    dead = jax.tree.map(lambda a: jnp.zeros((MAX_SUB * num, *a.shape[1:]), a.dtype), shapes)
+    # The tables, every row dead: `fan_setup`'s types, written out (`jax.eval_shape` of it would trace
+    # it once more, 40-60 ms of tracing).
+    slots = MAX_SUB * num
+    dead = jnp.zeros(slots, bool), Edges(jnp.zeros((slots, 2, 3), jnp.int32)), jnp.zeros((slots, 5), tri_clip.dtype)
     # The polygons, their window (step 0 writes the triangles') and their vertices' constraints are
     # only read by `bary_screen`, soft coverage and derivatives: where nobody reads them, XLA drops them
     # from the loop.
