@@ -110,7 +110,7 @@ def forward_pass(kind: str, size: int, clip: bool = True):
         # channels. The undifferentiated vectors by `(H, W)` planes, the dot product written out: XLA
         # on CPU reduces over a size-3 last axis many times slower. The light by components: its
         # gradient is then three sums over the image. The diffuse factor repeated over the channels:
-        # the gradient of a broadcast would be such a reduction. README, "Performance notes".
+        # the gradient of a broadcast would be such a reduction. README, "Performance notes for your own shaders".
         normal, position, color = jr.interpolate((normals, positions, colors), frags, faces)
         n = [normal[..., i] for i in range(3)]
         to_light = [light[i] - position[..., i] for i in range(3)]

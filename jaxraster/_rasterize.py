@@ -95,7 +95,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             return snap(*jax.lax.stop_gradient(ndc), resolution)
 
         # In memory: fused, each of the edge table's six corners and the live flag snapped again, in one
-        # kernel whose code XLA:CPU took 0.2-0.3 s of CPU to compile (README, "Compile time follows ...").
+        # kernel whose code XLA:CPU took 0.2-0.3 s of CPU to compile (docs/speed.md, "Compile time follows ...").
         x, y = computed_once(snapped, corners)
         edges, area_sign = setup_edges(x, y)
         # Each corner compared: a reduction over the 3 corners would be a slow kernel of its own.
