@@ -376,7 +376,8 @@ def markdown(rows, machine) -> str:
             "`clip=False`: `rasterize` without its clipping branch, in a fresh process (*same frame*: the forward "
             "image equals the default's, bit for bit). Ratio = peer time / jaxraster time (above 1: jaxraster is "
             "faster). llvmpipe renders jaxraster's frame (diffuse shading per fragment); *agrees*: the share of "
-            "pixels whose 8-bit colour is within 1 of jaxraster's in every channel; *colours only*: per-vertex colours without lighting, the cheaper frame of earlier runs. "
+            "pixels whose 8-bit colour is within 1 of jaxraster's in every channel; *colours only*: per-vertex "
+            "colours without lighting, the cheaper frame of earlier runs. "
             "jaxrenderer renders jaxraster's frame too (a shader of `peers/jaxrenderer_peer.py`); jaxrenderer "
             + (", ".join(why) if why else "ran everywhere") + ".\n")
     return head + "\n".join(lines) + note

@@ -135,6 +135,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
     # clipped triangles do nothing. A set-up of its own for the clipped fans compiled as long again.
     chunk = min(_CLIP_CHUNK, -(-num // MAX_SUB))  # its fans fit in a step's rows
     rows = max(num, MAX_SUB * chunk)
+    n_sub = MAX_SUB * num  # table rows: every fan slot of every triangle
     groups = -(-(1 + -(-num // chunk)) // _GROUP)
     n_clip = count_true(outside)
     # The triangles to clip first, each part in index order: a sort, not a running sum (a few kernels,
@@ -180,7 +181,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
             # branch copied the whole tables first, and each branch's write was kernels of its own): slot
             # 0 of each triangle at step 0, the fan slots of the clipped triangles after it (slot-major);
             # past the end, dropped, for padding.
-            drop = MAX_SUB * num
+            drop = n_sub
             slot_rows = jnp.arange(MAX_SUB, dtype=jnp.int32)[:, None] * num
             fans = jnp.where(f[None, :] < num, slot_rows + f[None, :], drop).reshape(-1)
             fans = jnp.pad(fans, (0, rows - fans.shape[0]), constant_values=drop)
@@ -207,8 +208,7 @@ def _sub_triangles(tri_clip: Float[Array, "F 3 4"], resolution: tuple[int, int],
 
     # The tables, every row dead: `fan_setup`'s types, written out (`jax.eval_shape` of it would trace
     # it once more, 40-60 ms of tracing).
-    slots = MAX_SUB * num
-    dead = jnp.zeros(slots, bool), Edges(jnp.zeros((slots, 2, 3), jnp.int32)), jnp.zeros((slots, 5), tri_clip.dtype)
+    dead = jnp.zeros(n_sub, bool), Edges(jnp.zeros((n_sub, 2, 3), jnp.int32)), jnp.zeros((n_sub, 5), tri_clip.dtype)
     # The polygons, their window (step 0 writes the triangles') and their vertices' constraints are
     # only read by `bary_screen`, soft coverage and derivatives: where nobody reads them, XLA drops them
     # from the loop.
